@@ -1,0 +1,174 @@
+"""Tests for srh_jax.data.io: files written byte by byte here, then read back."""
+
+import cv2
+import numpy as np
+import pytest
+
+from srh_jax.data import io
+
+DATA = np.array([[1.5, 2.0, np.inf], [4.0, -5.25, 6.0]], np.float32)
+
+
+def _pfm_bytes(array, header_sep=b"\n", big_endian=False):
+  """A PFM file built from the format's definition: rows bottom-to-top."""
+  magic = b"PF" if array.ndim == 3 else b"Pf"
+  scale = b"1.0" if big_endian else b"-1.0"
+  header = header_sep.join([magic, b"%d %d" % (array.shape[1], array.shape[0]), scale]) + b"\n"
+  return header + np.flipud(array).astype(">f4" if big_endian else "<f4").tobytes()
+
+
+@pytest.mark.parametrize("big_endian", [False, True])
+@pytest.mark.parametrize("header_sep", [b"\n", b" "])
+def test_read_pfm_one_channel(tmp_path, big_endian, header_sep):
+  path = tmp_path / "d.pfm"
+  path.write_bytes(_pfm_bytes(DATA, header_sep, big_endian))
+  out = io.read_pfm(path)
+  assert out.dtype == np.float32 and out.shape == (2, 3)
+  np.testing.assert_array_equal(out, DATA)  # inf kept, top row first
+
+
+@pytest.mark.parametrize("big_endian", [False, True])
+def test_read_pfm_three_channels_rgb_order(tmp_path, big_endian):
+  rgb = np.stack([DATA, DATA * 10, DATA * 100], axis=-1)
+  path = tmp_path / "c.pfm"
+  path.write_bytes(_pfm_bytes(rgb, big_endian=big_endian))
+  np.testing.assert_array_equal(io.read_pfm(path), rgb)
+
+
+@pytest.mark.parametrize("little_endian", [True, False])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_write_pfm_matches_format(tmp_path, little_endian, channels):
+  array = DATA if channels == 1 else np.stack([DATA, DATA + 1, DATA + 2], axis=-1)
+  path = tmp_path / "w.pfm"
+  io.write_pfm(path, array, little_endian=little_endian)
+  raw = path.read_bytes()
+  magic, size, scale, body = raw.split(b"\n", 3)
+  assert magic == (b"Pf" if channels == 1 else b"PF")
+  assert size.split() == [b"3", b"2"]
+  assert (float(scale) < 0) == little_endian
+  decoded = np.flipud(np.frombuffer(body, "<f4" if little_endian else ">f4").reshape(array.shape))
+  np.testing.assert_array_equal(decoded, array)
+  np.testing.assert_array_equal(io.read_pfm(path), array)
+
+
+def test_pfm_errors_name_the_file(tmp_path):
+  missing = tmp_path / "missing.pfm"
+  with pytest.raises(FileNotFoundError, match="missing.pfm"):
+    io.read_pfm(missing)
+  truncated = tmp_path / "truncated.pfm"
+  truncated.write_bytes(_pfm_bytes(DATA)[:-5])
+  with pytest.raises(io.FormatError, match=r"truncated\.pfm: truncated PFM.*needs 36 bytes, the file has 31"):
+    io.read_pfm(truncated)
+  png = tmp_path / "png.pfm"
+  cv2.imwrite(str(tmp_path / "x.png"), np.zeros((4, 4), np.uint8))
+  png.write_bytes((tmp_path / "x.png").read_bytes())
+  with pytest.raises(io.FormatError, match=r"png\.pfm: not a PFM file"):
+    io.read_pfm(png)
+  bad = tmp_path / "bad.pfm"
+  bad.write_bytes(b"Pf\nthree 2\n-1\n" + bytes(24))
+  with pytest.raises(io.FormatError, match="bad.pfm: bad PFM header"):
+    io.read_pfm(bad)
+
+
+def test_kitti_round_trip_and_encoding(tmp_path):
+  disparity = np.array([[0.0, 1.0, 2.5], [100.25, 7.0, 255.99]], np.float32)
+  valid = np.array([[True, True, False], [True, True, True]])
+  path = tmp_path / "000000_10.png"
+  io.write_kitti_disparity(path, disparity, valid)
+  raw = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
+  assert raw.dtype == np.uint16
+  # Valid zero is stored as 1 so that it stays valid; invalid is 0; others are round(d * 256).
+  np.testing.assert_array_equal(raw, [[1, 256, 0], [25664, 1792, 65533]])
+  out, out_valid = io.read_kitti_disparity(path)
+  np.testing.assert_array_equal(out_valid, valid)
+  np.testing.assert_allclose(out[valid], [1 / 256, 1.0, 100.25, 7.0, 65533 / 256])
+  assert out[0, 2] == 0
+
+
+def test_kitti_errors(tmp_path):
+  with pytest.raises(ValueError, match=r"\[0, 256\)"):
+    io.write_kitti_disparity(tmp_path / "x.png", np.full((2, 2), 300.0), np.ones((2, 2), bool))
+  eight_bit = tmp_path / "eight.png"
+  cv2.imwrite(str(eight_bit), np.full((4, 4), 7, np.uint8))
+  with pytest.raises(io.FormatError, match="eight.png: a KITTI disparity map is a 1-channel 16-bit PNG"):
+    io.read_kitti_disparity(eight_bit)
+  cut = tmp_path / "cut.png"
+  cv2.imwrite(str(tmp_path / "full.png"), np.arange(64 * 64, dtype=np.uint16).reshape(64, 64))
+  cut.write_bytes((tmp_path / "full.png").read_bytes()[:40])
+  with pytest.raises(io.FormatError, match="cut.png: not a readable PNG"):
+    io.read_kitti_disparity(cut)
+
+
+def test_read_disparity_dispatch(tmp_path):
+  (tmp_path / "d.pfm").write_bytes(_pfm_bytes(DATA))
+  d, valid = io.read_disparity(tmp_path / "d.pfm")
+  np.testing.assert_array_equal(valid, np.isfinite(DATA))
+  np.testing.assert_array_equal(d, np.where(np.isfinite(DATA), DATA, 0))
+
+  (tmp_path / "d3.pfm").write_bytes(_pfm_bytes(np.stack([DATA] * 3, axis=-1)))
+  d, _ = io.read_disparity(tmp_path / "d3.pfm")
+  assert d.shape == (2, 3)
+
+  np.save(tmp_path / "d.npy", np.array([[1.0, np.nan], [np.inf, 3.0]]))
+  d, valid = io.read_disparity(tmp_path / "d.npy")
+  assert d.dtype == np.float32
+  np.testing.assert_array_equal(valid, [[True, False], [False, True]])
+  np.testing.assert_array_equal(d, [[1.0, 0.0], [0.0, 3.0]])
+
+  cv2.imwrite(str(tmp_path / "k.png"), np.array([[0, 512]], np.uint16))
+  d, valid = io.read_disparity(tmp_path / "k.png")
+  np.testing.assert_array_equal(d, [[0.0, 2.0]])
+  np.testing.assert_array_equal(valid, [[False, True]])
+
+  with pytest.raises(io.FormatError, match=r"d\.exr: unknown disparity format"):
+    io.read_disparity(tmp_path / "d.exr")
+
+
+def test_read_image_grey_colour_jpeg(tmp_path):
+  grey = np.arange(12, dtype=np.uint8).reshape(3, 4)
+  cv2.imwrite(str(tmp_path / "grey.png"), grey)
+  out = io.read_image(tmp_path / "grey.png")
+  assert out.shape == (3, 4, 3) and out.dtype == np.uint8
+  for c in range(3):
+    np.testing.assert_array_equal(out[..., c], grey)
+
+  bgr = np.zeros((3, 4, 3), np.uint8)
+  bgr[..., 2] = 200  # red in OpenCV's BGR order
+  cv2.imwrite(str(tmp_path / "red.png"), bgr)
+  np.testing.assert_array_equal(io.read_image(tmp_path / "red.png")[0, 0], [200, 0, 0])
+
+  bgra = np.concatenate([bgr, np.full((3, 4, 1), 255, np.uint8)], axis=-1)
+  cv2.imwrite(str(tmp_path / "alpha.png"), bgra)
+  np.testing.assert_array_equal(io.read_image(tmp_path / "alpha.png")[0, 0], [200, 0, 0])
+
+  cv2.imwrite(str(tmp_path / "img.jpg"), np.full((16, 16, 3), 128, np.uint8))
+  jpeg = io.read_image(tmp_path / "img.jpg")
+  assert jpeg.shape == (16, 16, 3) and abs(int(jpeg[8, 8, 0]) - 128) <= 2
+
+
+def test_read_image_errors(tmp_path):
+  with pytest.raises(FileNotFoundError, match="nope.png"):
+    io.read_image(tmp_path / "nope.png")
+  (tmp_path / "text.png").write_text("not an image")
+  with pytest.raises(io.FormatError, match="text.png: not a readable image"):
+    io.read_image(tmp_path / "text.png")
+  cv2.imwrite(str(tmp_path / "deep.png"), np.zeros((2, 2), np.uint16))
+  with pytest.raises(io.FormatError, match="deep.png: expected an 8-bit image"):
+    io.read_image(tmp_path / "deep.png")
+
+
+def test_read_calib(tmp_path):
+  path = tmp_path / "calib.txt"
+  path.write_text(
+      "cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]\n"
+      "cam1=[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]\n"
+      "doffs=131.111\nbaseline=193.001\nwidth=2964\nheight=1988\nndisp=280\n")
+  calib = io.read_calib(path)
+  assert calib["focal_length"] == 3997.684
+  assert calib["baseline"] == 193.001
+  assert calib["doffs"] == 131.111
+  assert calib["ndisp"] == 280
+  assert calib["width"] == "2964"
+  (tmp_path / "broken.txt").write_text("doffs=1\n")
+  with pytest.raises(io.FormatError, match=r"broken.txt: missing calibration entries \['cam0', 'baseline'\]"):
+    io.read_calib(tmp_path / "broken.txt")

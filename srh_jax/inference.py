@@ -1,0 +1,70 @@
+"""Inference on arbitrary images: standardise, pad to the model's grid, run, crop back.
+
+  disparity = srh_jax.predict(variables, left_uint8, right_uint8, max_disp=192)
+"""
+
+import functools
+
+import jax
+import numpy as np
+
+from srh_jax.data import transforms
+from srh_jax.models import srhnet
+
+
+def _as_batch(image, which):
+  """uint8 (H, W), (H, W, 1|3) or (B, H, W, 1|3) -> (B, H, W, 3); second value: was batched."""
+  image = np.asarray(image)
+  if image.ndim == 2:
+    image = image[..., None]
+  batched = image.ndim == 4
+  if image.ndim == 3:
+    image = image[None]
+  if image.ndim != 4 or image.shape[-1] not in (1, 3):
+    raise ValueError(f"{which} image must be (H, W), (H, W, 1|3) or (B, H, W, 1|3), got shape "
+                     f"{np.shape(image)}")
+  if image.shape[-1] == 1:
+    image = np.repeat(image, 3, axis=-1)
+  return image, batched
+
+
+def padded_size(height, width):
+  """The size the model runs at: multiples of 16, at least 256 in each direction."""
+  up = lambda n: max(256, -(-n // 16) * 16)
+  return up(height), up(width)
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted_apply(**model_options):
+  model = srhnet.SRHNet(**model_options)
+  return jax.jit(lambda variables, left, right: model.apply(variables, left, right))
+
+
+def predict(variables, left, right, *, max_disp=192, **model_options):
+  """Disparity of the left view for uint8 image pairs of any size.
+
+  Each image is standardised per channel (as the release does), zero-padded at the top
+  and left (as the release's test code does) to `padded_size`, and the disparity is
+  cropped back.
+
+  Args:
+    variables: the model variables ({"params", "batch_stats"}).
+    left, right: uint8 images (H, W), (H, W, 1|3) or (B, H, W, 1|3), the same shape.
+    max_disp: disparity range at test time (a multiple of 4; need not match training).
+    **model_options: further `SRHNet` fields (aggregation, regression, dtype, ...).
+
+  Returns:
+    float32 numpy disparity (H, W), or (B, H, W) for batched input.
+  """
+  left, batched = _as_batch(left, "left")
+  right, _ = _as_batch(right, "right")
+  if left.shape != right.shape:
+    raise ValueError(f"left and right images differ in shape: {left.shape} vs {right.shape}")
+  b, h, w, _ = left.shape
+  ph, pw = padded_size(h, w)
+  pad = ((0, 0), (ph - h, 0), (pw - w, 0), (0, 0))
+  left = np.pad(transforms.standardize(left), pad)
+  right = np.pad(transforms.standardize(right), pad)
+  disparity = _jitted_apply(max_disp=max_disp, **model_options)(variables, left, right)
+  disparity = np.asarray(disparity)[:, ph - h:, pw - w:]
+  return disparity if batched else disparity[0]

@@ -1,0 +1,198 @@
+"""Cost aggregation: the recurrent hourglass step, the two ablation aggregators, the sweep.
+
+The recurrent aggregators ("srh", "stacked_gru") are steps over disparity: each takes
+its hidden states and one cost map C(i) and returns new states plus 1-channel cost
+maps. `recurrent_sweep` runs them as one `scan` over i = 0 .. D/4 whose carry holds the
+states, with per-step or nested (chunked) rematerialisation for training. The 3D-CNN
+baseline ("cnn3d", PSMNet's stacked hourglass) filters the materialised volume instead.
+"""
+
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from srh_jax.models import convgru
+from srh_jax.models import cost
+from srh_jax.models import layers
+
+REMAT_MODES = ("none", "step", "nested")
+
+
+class Head(nn.Module):
+  """BasicConv 3x3 32->8 with GroupNorm(1 group), then 3x3 conv 8->1 with bias.
+
+  (B, h, w, 32) -> (B, h, w) cost map.
+  """
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    x = layers.BasicConv(8, groups=1, dtype=self.dtype, name="basic")(x)
+    return layers.Conv(1, use_bias=True, dtype=self.dtype, name="conv")(x)[..., 0]
+
+
+class SRHStep(nn.Module):
+  """One disparity of the stacked recurrent hourglass (SPEC rows 1-16).
+
+  State: (h1a, h2a) (B, h, w, 32); (h3a, h1b) (B, h/2, w/2, 48); (h4a, h2b) (B, h/4, w/4, 64).
+  """
+  dtype: Any = jnp.float32
+
+  @staticmethod
+  def initial_state(f_left):
+    b, h, w, _ = f_left.shape
+    z = lambda s, c: jnp.zeros((b, h // s, w // s, c), f_left.dtype)
+    return (z(1, 32), z(1, 32), z(2, 48), z(2, 48), z(4, 64), z(4, 64))
+
+  @nn.compact
+  def __call__(self, state, cost_map, train):
+    """Returns (new state, (out1, out2)) in training, (new state, (out2,)) otherwise."""
+    d = self.dtype
+    h1a, h2a, h3a, h1b, h4a, h2b = state
+    # The two pre-processing GRUs.
+    h1a = convgru.ConvGRU(32, d, name="gru1a")(cost_map, h1a)
+    h2a = convgru.ConvGRU(32, d, name="gru2a")(h1a, h2a)
+    # Hourglass 1.
+    h3a = convgru.ConvGRU(48, d, name="gru3a")(
+        layers.BasicConv(48, 2, dtype=d, name="conv1a")(h2a), h3a)
+    h4a = convgru.ConvGRU(64, d, name="gru4a")(
+        layers.BasicConv(64, 2, dtype=d, name="conv2a")(h3a), h4a)
+    rem0 = layers.Conv2x(48, True, d, name="deconv2")(h4a, h3a)
+    rem1 = layers.Conv2x(32, True, d, name="deconv1")(rem0, h2a)
+    # Hourglass 2.
+    h1b = convgru.ConvGRU(48, d, name="gru1b")(
+        layers.Conv2x(48, False, d, name="conv1b")(rem1, rem0), h1b)
+    h2b = convgru.ConvGRU(64, d, name="gru2b")(
+        layers.Conv2x(64, False, d, name="conv2b")(h1b, h4a), h2b)
+    f = layers.Conv2x(48, True, d, name="deconv4b")(h2b, h1b)
+    g = layers.Conv2x(32, True, d, name="deconv3b")(f, rem1)
+    out2 = Head(d, name="head2")(g)
+    outs = (out2,)
+    # The first head only feeds the training loss; initialisation must create it anyway.
+    if train or self.is_initializing():
+      outs = (Head(d, name="head1")(rem1), out2)
+    return (h1a, h2a, h3a, h1b, h4a, h2b), outs
+
+
+class StackedGRUStep(nn.Module):
+  """The RMVSNet-style ablation: three stacked 3x3 ConvGRUs (32 ch), then the 2-conv head."""
+  dtype: Any = jnp.float32
+
+  @staticmethod
+  def initial_state(f_left):
+    b, h, w, _ = f_left.shape
+    return tuple(jnp.zeros((b, h, w, 32), f_left.dtype) for _ in range(3))
+
+  @nn.compact
+  def __call__(self, state, cost_map, train):
+    del train
+    x, new_state = cost_map, []
+    for j, h in enumerate(state):
+      x = convgru.ConvGRU(32, self.dtype, name=f"gru{j + 1}")(x, h)
+      new_state.append(x)
+    return tuple(new_state), (Head(self.dtype, name="head")(x),)
+
+
+def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train):
+  """Runs `model.aggregator` (a step module) over disparities 0 .. num_steps - 1.
+
+  Args:
+    model: the bound parent module holding the step module as `aggregator`.
+    f_left, f_right: (B, h, w, 32) features.
+    num_steps: D/4 + 1.
+    remat: "none", "step" (rematerialise each step in the backward pass) or "nested"
+      (scan over chunks of about sqrt(num_steps) steps, each chunk rematerialised, so
+      only chunk-boundary states and one chunk's step states are stored).
+    train: whether the training outputs are wanted.
+
+  Returns:
+    Tuple of (B, num_steps, h, w) cost stacks, one per output head.
+  """
+  padded = cost.pad_right_features(f_right, num_steps)
+  state = model.aggregator.initial_state(f_left)
+  scan = lambda fn: nn.scan(fn, variable_broadcast="params", split_rngs={"params": False},
+                            in_axes=(0, nn.broadcast, nn.broadcast))
+  step_remat = (lambda fn: fn) if remat == "none" else (
+      lambda fn: nn.remat(fn, prevent_cse=False))
+
+  def step(mdl, carry, i, fl, fr):
+    return mdl.aggregator(carry, cost.cost_map(fl, fr, i), train)
+
+  if remat == "nested":
+    chunk = max(1, round(math.sqrt(num_steps)))
+    num_chunks = -(-num_steps // chunk)
+
+    def masked_step(mdl, carry, i, fl, fr):
+      # Steps past the last disparity (padding of the final chunk) leave the state alone.
+      new, outs = step(mdl, carry, i, fl, fr)
+      return jax.tree.map(lambda a, b: jnp.where(i < num_steps, a, b), new, carry), outs
+
+    def chunk_fn(mdl, carry, idx, fl, fr):
+      return scan(step_remat(masked_step))(mdl, carry, idx, fl, fr)
+
+    idx = jnp.arange(num_chunks * chunk).reshape(num_chunks, chunk)
+    _, outs = scan(nn.remat(chunk_fn, prevent_cse=False))(model, state, idx, f_left, padded)
+    outs = jax.tree.map(lambda o: o.reshape((-1,) + o.shape[2:])[:num_steps], outs)
+  else:
+    _, outs = scan(step_remat(step))(model, state, jnp.arange(num_steps), f_left, padded)
+  # Scan outputs are (num_steps, B, h, w); the regression wants disparity second.
+  return tuple(jnp.swapaxes(o, 0, 1).astype(jnp.float32) for o in outs)
+
+
+class Hourglass3D(nn.Module):
+  """The stacked 3D-CNN hourglass baseline (PSMNet "stackhourglass").
+
+  Materialises the (B, n, h, w, 64) volume: the memory baseline the paper measures against.
+  """
+  dtype: Any = jnp.float32
+
+  def _convbn(self, x, features, train, name, strides=1, relu=True):
+    x = layers.Conv(features, (3, 3, 3), strides, 1, dtype=self.dtype, name=f"{name}_conv")(x)
+    x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                     dtype=self.dtype, name=f"{name}_bn")(x)
+    return nn.relu(x) if relu else x
+
+  def _deconvbn(self, x, features, like, train, name):
+    x = layers.ConvTranspose(features, (3, 3, 3), 2, 1, 1, dtype=self.dtype,
+                             name=f"{name}_deconv")(x)
+    # Odd disparity counts (D/4 + 1) come back one plane long: crop to the skip's shape.
+    x = x[:, :like.shape[1], :like.shape[2], :like.shape[3]]
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                        dtype=self.dtype, name=f"{name}_bn")(x)
+
+  def _hourglass(self, x, presqu, postsqu, train, name):
+    out = self._convbn(x, 64, train, f"{name}_1", strides=2)
+    pre = self._convbn(out, 64, train, f"{name}_2", relu=False)
+    pre = nn.relu(pre + postsqu if postsqu is not None else pre)
+    out = self._convbn(pre, 64, train, f"{name}_3", strides=2)
+    out = self._convbn(out, 64, train, f"{name}_4")
+    post = self._deconvbn(out, 64, pre, train, f"{name}_5")
+    post = nn.relu(post + (presqu if presqu is not None else pre))
+    out = self._deconvbn(post, 32, x, train, f"{name}_6")
+    return out, pre, post
+
+  def _head(self, x, train, name):
+    x = self._convbn(x, 32, train, f"{name}_1")
+    return layers.Conv(1, (3, 3, 3), dtype=self.dtype, name=f"{name}_2")(x)[..., 0]
+
+  @nn.compact
+  def __call__(self, f_left, f_right, num_steps, train):
+    """Returns the three (B, n, h, w) cost stacks in training, the last otherwise."""
+    volume = cost.cost_volume(f_left, f_right, num_steps).astype(self.dtype)
+    cost0 = self._convbn(self._convbn(volume, 32, train, "dres0_1"), 32, train, "dres0_2")
+    cost0 = self._convbn(self._convbn(cost0, 32, train, "dres1_1"), 32, train, "dres1_2",
+                         relu=False) + cost0
+    out1, pre1, post1 = self._hourglass(cost0, None, None, train, "dres2")
+    out1 = out1 + cost0
+    out2, _, post2 = self._hourglass(out1, pre1, post1, train, "dres3")
+    out2 = out2 + cost0
+    out3, _, _ = self._hourglass(out2, pre1, post2, train, "dres4")
+    out3 = out3 + cost0
+    cost1 = self._head(out1, train, "classif1")
+    cost2 = self._head(out2, train, "classif2") + cost1
+    cost3 = self._head(out3, train, "classif3") + cost2
+    costs = (cost1, cost2, cost3) if train else (cost3,)
+    return tuple(c.astype(jnp.float32) for c in costs)

@@ -1,0 +1,87 @@
+"""Shared feature extractor (PSMNet's): residual tower plus spatial pyramid pooling.
+
+(B, H, W, 3) standardised image -> (B, H/4, W/4, 32) features, H and W >= 256 so that
+the 64-wide pooling window fits at 1/4 scale.
+"""
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from srh_jax.models import layers
+
+
+class ConvBN(nn.Module):
+  """Convolution without bias -> BatchNorm (eps 1e-5, PyTorch momentum 0.1), optional ReLU."""
+  features: int
+  kernel: int = 3
+  strides: int = 1
+  padding: int = 1
+  dilation: int = 1
+  relu: bool = True
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, train):
+    # PSMNet's convbn pads by the dilation when it is above one.
+    padding = self.dilation if self.dilation > 1 else self.padding
+    x = layers.Conv(self.features, (self.kernel, self.kernel), self.strides, padding,
+                    self.dilation, dtype=self.dtype, name="conv")(x)
+    x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                     dtype=self.dtype, name="bn")(x)
+    return nn.relu(x) if self.relu else x
+
+
+class BasicBlock(nn.Module):
+  """conv3x3-BN-ReLU, conv3x3-BN, plus the (optionally 1x1 conv-BN) shortcut; no final ReLU."""
+  features: int
+  strides: int = 1
+  dilation: int = 1
+  downsample: bool = False
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, train):
+    y = ConvBN(self.features, 3, self.strides, 1, self.dilation, dtype=self.dtype,
+               name="conv1")(x, train)
+    y = ConvBN(self.features, 3, 1, 1, self.dilation, relu=False, dtype=self.dtype,
+               name="conv2")(y, train)
+    if self.downsample:
+      x = ConvBN(self.features, 1, self.strides, 0, relu=False, dtype=self.dtype,
+                 name="downsample")(x, train)
+    return y + x
+
+
+class FeatureExtractor(nn.Module):
+  """PSMNet feature extractor: (B, H, W, 3) -> (B, H/4, W/4, 32)."""
+  dtype: Any = jnp.float32
+
+  def _layer(self, x, train, name, blocks, features, strides=1, dilation=1):
+    downsample = strides != 1 or x.shape[-1] != features
+    for b in range(blocks):
+      x = BasicBlock(features, strides if b == 0 else 1, dilation, downsample and b == 0,
+                     dtype=self.dtype, name=f"{name}_{b}")(x, train)
+    return x
+
+  @nn.compact
+  def __call__(self, image, train=False):
+    x = image
+    for j, strides in enumerate((2, 1, 1)):
+      x = ConvBN(32, 3, strides, dtype=self.dtype, name=f"firstconv_{j}")(x, train)
+    x = self._layer(x, train, "layer1", 3, 32)
+    raw = self._layer(x, train, "layer2", 16, 64, strides=2)
+    x = self._layer(raw, train, "layer3", 3, 128)
+    skip = self._layer(x, train, "layer4", 3, 128, dilation=2)
+
+    b, h, w, _ = skip.shape
+    branches = []
+    # Concatenation order of the release: pool 8, 16, 32, 64 (branch4 .. branch1).
+    for j, size in ((4, 8), (3, 16), (2, 32), (1, 64)):
+      y = nn.avg_pool(skip, (size, size), strides=(size, size))
+      y = ConvBN(32, 1, padding=0, dtype=self.dtype, name=f"branch{j}")(y, train)
+      branches.append(jax.image.resize(y, (b, h, w, 32), "bilinear").astype(y.dtype))
+    x = jnp.concatenate([raw, skip] + branches, axis=-1)
+    x = ConvBN(128, 3, dtype=self.dtype, name="lastconv")(x, train)
+    return layers.Conv(32, (1, 1), padding=0, dtype=self.dtype, name="lastconv_1")(x)

@@ -1,0 +1,144 @@
+"""Convolution building blocks shared by the feature extractor and the aggregators.
+
+Initialisation follows the release: convolutions use Kaiming-normal (fan_out, ReLU
+gain), convolution biases uniform(+-1/sqrt(fan_in)), transposed convolutions
+Kaiming-uniform with a = sqrt(5) (PyTorch's default), norm scales 1 and offsets 0.
+"""
+
+import math
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+conv_kernel_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+def _fan_in_bias_init(fan_in):
+  bound = 1.0 / math.sqrt(fan_in)
+
+  def init(key, shape, dtype=jnp.float32):
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+  return init
+
+
+class Conv(nn.Module):
+  """N-d convolution with PyTorch's (kernel, stride, padding, dilation) semantics.
+
+  (B, *spatial, Cin) -> (B, *spatial', features); the kernel is stored (*k, Cin, Cout).
+  """
+  features: int
+  kernel_size: Sequence[int] = (3, 3)
+  strides: int = 1
+  padding: int = 1
+  dilation: int = 1
+  use_bias: bool = False
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    ks = tuple(self.kernel_size)
+    nd = len(ks)
+    kernel = self.param("kernel", conv_kernel_init, ks + (x.shape[-1], self.features))
+    spatial = "DHW"[-nd:]
+    y = jax.lax.conv_general_dilated(
+        x.astype(self.dtype), kernel.astype(self.dtype), window_strides=(self.strides,) * nd,
+        padding=[(self.padding, self.padding)] * nd, rhs_dilation=(self.dilation,) * nd,
+        dimension_numbers=(f"N{spatial}C", f"{spatial}IO", f"N{spatial}C"))
+    if self.use_bias:
+      bias = self.param("bias", _fan_in_bias_init(x.shape[-1] * math.prod(ks)), (self.features,))
+      y = y + bias.astype(self.dtype)
+    return y
+
+
+def conv_transpose(x, kernel, stride, padding, output_padding=0):
+  """PyTorch ConvTranspose (no groups, no dilation) on channels-last inputs.
+
+  Args:
+    x: (B, *spatial, Cin).
+    kernel: (*k, Cin, Cout), i.e. PyTorch's (Cin, Cout, *k) weight moved to the back.
+    stride, padding, output_padding: PyTorch's integers, the same for every dim.
+
+  Returns:
+    (B, *out, Cout) with out = (in - 1) * stride - 2 * padding + k + output_padding.
+  """
+  nd = kernel.ndim - 2
+  ks = kernel.shape[:nd]
+  # A transposed convolution is a convolution of the stride-dilated input with the
+  # spatially flipped kernel, padded by k - 1 - padding on each side.
+  flipped = jnp.flip(kernel, axis=tuple(range(nd)))
+  pads = [(k - 1 - padding, k - 1 - padding + output_padding) for k in ks]
+  spatial = "DHW"[-nd:]
+  return jax.lax.conv_general_dilated(
+      x, flipped.astype(x.dtype), window_strides=(1,) * nd, padding=pads,
+      lhs_dilation=(stride,) * nd,
+      dimension_numbers=(f"N{spatial}C", f"{spatial}IO", f"N{spatial}C"))
+
+
+class ConvTranspose(nn.Module):
+  """PyTorch-equivalent transposed convolution without bias (kernel stored (*k, Cin, Cout))."""
+  features: int
+  kernel_size: Sequence[int] = (4, 4)
+  strides: int = 2
+  padding: int = 1
+  output_padding: int = 0
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    ks = tuple(self.kernel_size)
+    # PyTorch's kaiming_uniform(a=sqrt(5)) on a (Cin, Cout, *k) weight: fan_in = Cout * prod(k),
+    # bound = 1 / sqrt(fan_in).
+    bound = 1.0 / math.sqrt(self.features * math.prod(ks))
+    kernel = self.param(
+        "kernel",
+        lambda key, shape: jax.random.uniform(key, shape, jnp.float32, -bound, bound),
+        ks + (x.shape[-1], self.features))
+    return conv_transpose(x.astype(self.dtype), kernel, self.strides, self.padding,
+                          self.output_padding)
+
+
+def group_norm(channels, groups=None, dtype=jnp.float32, name=None):
+  """GroupNorm as the release uses it: Ch/8 groups unless given, epsilon 1e-5."""
+  return nn.GroupNorm(num_groups=groups or channels // 8, epsilon=1e-5,
+                      use_fast_variance=False, dtype=dtype, name=name)
+
+
+class BasicConv(nn.Module):
+  """Convolution (or 4x4 stride-2 transposed convolution) -> GroupNorm -> ReLU, no bias.
+
+  The release's BasicConv for 2D maps in the aggregation.
+  """
+  features: int
+  strides: int = 1
+  deconv: bool = False
+  groups: int | None = None
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    if self.deconv:
+      x = ConvTranspose(self.features, (4, 4), 2, 1, dtype=self.dtype, name="deconv")(x)
+    else:
+      x = Conv(self.features, (3, 3), self.strides, 1, dtype=self.dtype, name="conv")(x)
+    return nn.relu(group_norm(self.features, self.groups, self.dtype, name="gn")(x))
+
+
+class Conv2x(nn.Module):
+  """Down (3x3 s2) or up (4x4 s2 transposed) BasicConv, concat with the skip, 3x3 BasicConv.
+
+  (B, h, w, Cin), skip (B, h', w', features) -> (B, h', w', features).
+  """
+  features: int
+  deconv: bool = False
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, skip):
+    x = BasicConv(self.features, 2, self.deconv, dtype=self.dtype, name="conv1")(x)
+    if x.shape != skip.shape:
+      raise ValueError(f"Conv2x: {x.shape} does not match its skip {skip.shape}")
+    x = jnp.concatenate([x, skip], axis=-1)
+    return BasicConv(self.features, dtype=self.dtype, name="conv2")(x)

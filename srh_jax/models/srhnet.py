@@ -1,0 +1,93 @@
+"""SRH-Net: features -> cost maps swept by a recurrent hourglass -> soft-argmin regression.
+
+  variables = SRHNet().init(key, left, right)
+  disparity = SRHNet().apply(variables, left, right)                     # (B, H, W)
+  (d1, d2), updates = SRHNet().apply(variables, left, right, train=True,
+                                     mutable=["batch_stats"])
+
+Inputs are (B, H, W, 3) per-image standardised images with H and W multiples of 16 and
+at least 256 (see `srh_jax.predict` for arbitrary uint8 images). The recurrent weights
+are shared over disparity, so variables trained at one `max_disp` serve any other.
+"""
+
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from srh_jax.models import aggregation
+from srh_jax.models import features
+from srh_jax.models import regression
+
+AGGREGATIONS = ("srh", "stacked_gru", "cnn3d")
+
+
+def check_inputs(left_shape, right_shape, max_disp):
+  """Raises ValueError unless the model can run on images of these shapes."""
+  if max_disp <= 0 or max_disp % 4:
+    raise ValueError(f"max_disp must be a positive multiple of 4, got {max_disp}")
+  if tuple(left_shape) != tuple(right_shape):
+    raise ValueError(f"left and right images differ in shape: {tuple(left_shape)} vs "
+                     f"{tuple(right_shape)}")
+  if len(left_shape) != 4 or left_shape[-1] != 3:
+    raise ValueError(f"expected images of shape (B, H, W, 3), got {tuple(left_shape)}")
+  _, h, w, _ = left_shape
+  if h % 16 or w % 16 or h < 256 or w < 256:
+    raise ValueError(
+        f"image size {h}x{w} is not supported: H and W must be multiples of 16 and at least "
+        "256 (the 64-wide pooling window of the features runs at 1/4 scale); pad the images "
+        "(srh_jax.predict does) and crop the disparity back")
+
+
+class SRHNet(nn.Module):
+  """Stereo network. Fields:
+
+  max_disp: disparity range D (a multiple of 4); disparities 0 .. D are regressed.
+  aggregation: "srh" (the paper), "stacked_gru" or "cnn3d" (the two ablation baselines).
+  remat: "none", "step" or "nested" rematerialisation of the recurrent sweep (training
+    memory O(D), O(D) with smaller states, or about O(sqrt(D))); no effect on "cnn3d".
+  regression: "volume" (the release) or "streaming" (same result, O(H * W) memory).
+  dtype: compute dtype of the features and the aggregation; regression runs in float32.
+  """
+  max_disp: int = 192
+  aggregation: str = "srh"
+  remat: str = "step"
+  regression: str = "volume"
+  dtype: Any = jnp.float32
+
+  def setup(self):
+    for field, value, allowed in (("aggregation", self.aggregation, AGGREGATIONS),
+                                  ("remat", self.remat, aggregation.REMAT_MODES),
+                                  ("regression", self.regression, regression.MODES)):
+      if value not in allowed:
+        raise ValueError(f"SRHNet.{field} must be one of {allowed}, got {value!r}")
+    self.feature = features.FeatureExtractor(self.dtype)
+    self.aggregator = {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep,
+                       "cnn3d": aggregation.Hourglass3D}[self.aggregation](self.dtype)
+
+  def __call__(self, left, right, train=False):
+    """Args:
+      left, right: (B, H, W, 3) standardised images.
+      train: training mode (batch statistics, every head's output).
+
+    Returns:
+      (B, H, W) float32 disparity from the last head; with train=True a tuple of them,
+      one per head: (d1, d2) for "srh", (d,) for "stacked_gru", (d1, d2, d3) for "cnn3d".
+    """
+    check_inputs(left.shape, right.shape, self.max_disp)
+    b, h, w, _ = left.shape
+    if train:
+      # As in the release, each view gets its own BatchNorm statistics (and update).
+      f_left = self.feature(left.astype(self.dtype), True)
+      f_right = self.feature(right.astype(self.dtype), True)
+    else:
+      feats = self.feature(jnp.concatenate([left, right], 0).astype(self.dtype), False)
+      f_left, f_right = feats[:b], feats[b:]
+    num_steps = self.max_disp // 4 + 1
+    if self.aggregation == "cnn3d":
+      costs = self.aggregator(f_left, f_right, num_steps, train)
+    else:
+      costs = aggregation.recurrent_sweep(self, f_left, f_right, num_steps, remat=self.remat,
+                                          train=train)
+    disps = tuple(regression.regress(c, self.max_disp, h, w, self.regression) for c in costs)
+    return disps if train else disps[-1]

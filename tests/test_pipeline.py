@@ -1,0 +1,99 @@
+"""Tests for srh_jax.data.pipeline: batches, shuffling and exact resumption."""
+
+import numpy as np
+import pytest
+
+from srh_jax.data import pipeline
+from srh_jax.data import synthetic
+from srh_jax.data import transforms
+
+
+class _IndexedDataset:
+  """Sample i has constant disparity i, so batches reveal which samples they hold."""
+
+  def __init__(self, length):
+    self.length = length
+
+  def __len__(self):
+    return self.length
+
+  def __getitem__(self, index):
+    rng = np.random.default_rng(index)
+    return {
+        "left": rng.integers(0, 256, (20, 24, 3), dtype=np.uint8),
+        "right": rng.integers(0, 256, (20, 24, 3), dtype=np.uint8),
+        "disparity": np.full((20, 24), float(index), np.float32),
+        "valid": np.ones((20, 24), bool),
+        "name": str(index),
+    }
+
+
+def _all_augmentations():
+  config = transforms.default_augment_config()
+  config.update(photometric=True, occlusion=True, scaling=True)
+  return config
+
+
+def _assert_batches_equal(a, b):
+  assert a.keys() == b.keys()
+  for key in a:
+    np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_batch_shapes_dtypes_and_standardisation():
+  dataset = synthetic.SyntheticDataset(seed=0, length=4, height=32, width=48, max_disp=16)
+  it = pipeline.make_train_iterator(dataset, batch_size=2, crop_size=(24, 32), seed=1,
+                                    augment=transforms.default_augment_config(), num_workers=0, max_disp=8)
+  batch = next(it)
+  assert set(batch) == {"left", "right", "disparity", "valid"}
+  assert batch["left"].shape == batch["right"].shape == (2, 24, 32, 3)
+  assert batch["left"].dtype == np.float32 and batch["valid"].dtype == bool
+  assert batch["disparity"].shape == batch["valid"].shape == (2, 24, 32)
+  np.testing.assert_allclose(batch["left"].mean(axis=(1, 2)), 0, atol=1e-4)
+  np.testing.assert_allclose(batch["right"].std(axis=(1, 2)), 1, atol=1e-3)
+  # Ground truth at or beyond max_disp is invalid and zeroed.
+  assert (batch["disparity"][batch["valid"]] < 8).all()
+  assert (batch["disparity"][~batch["valid"]] == 0).all()
+
+
+def test_every_epoch_is_a_new_permutation():
+  it = pipeline.make_train_iterator(_IndexedDataset(6), batch_size=2, crop_size=(16, 16), seed=3,
+                                    augment=transforms.default_augment_config(), num_workers=0, max_disp=100)
+  order = [int(i) for _ in range(6) for i in next(it)["disparity"][:, 0, 0]]
+  assert sorted(order[:6]) == sorted(order[6:]) == list(range(6))
+  assert order[:6] != order[6:]
+
+
+@pytest.mark.parametrize("num_workers", [0, 1])
+def test_restoring_the_state_gives_the_same_next_batches(num_workers):
+  dataset = synthetic.SyntheticDataset(seed=0, length=5, height=32, width=48, max_disp=16)
+  kwargs = dict(batch_size=2, crop_size=(24, 32), seed=7, augment=_all_augmentations(), num_workers=num_workers,
+                max_disp=16)
+  it = pipeline.make_train_iterator(dataset, **kwargs)
+  for _ in range(3):  # past the first epoch boundary (5 samples)
+    next(it)
+  state = it.get_state()
+  expected = [next(it) for _ in range(2)]
+  resumed = pipeline.make_train_iterator(dataset, **kwargs)
+  resumed.set_state(state)
+  for want in expected:
+    _assert_batches_equal(next(resumed), want)
+  if num_workers == 0:
+    # A fresh iterator starts elsewhere, so the check above is not vacuous.
+    assert not np.array_equal(next(pipeline.make_train_iterator(dataset, **kwargs))["left"], expected[0]["left"])
+
+
+def test_augmentation_is_a_function_of_the_seed():
+  dataset = synthetic.SyntheticDataset(seed=0, length=3, height=32, width=48, max_disp=16)
+  kwargs = dict(batch_size=3, crop_size=(24, 32), augment=_all_augmentations(), num_workers=0, max_disp=16)
+  a = next(pipeline.make_train_iterator(dataset, seed=5, **kwargs))
+  b = next(pipeline.make_train_iterator(dataset, seed=5, **kwargs))
+  c = next(pipeline.make_train_iterator(dataset, seed=6, **kwargs))
+  _assert_batches_equal(a, b)
+  assert not np.array_equal(a["left"], c["left"])
+
+
+def test_empty_dataset_is_an_error():
+  with pytest.raises(ValueError, match="dataset is empty"):
+    pipeline.make_train_iterator([], batch_size=1, crop_size=(8, 8), seed=0,
+                                 augment=transforms.default_augment_config())

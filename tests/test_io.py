@@ -86,7 +86,7 @@ def test_kitti_round_trip_and_encoding(tmp_path):
 
 
 def test_kitti_errors(tmp_path):
-  with pytest.raises(ValueError, match=r"\[0, 256\)"):
+  with pytest.raises(ValueError, match=r"must lie in \[0, 65535 / 256\]"):
     io.write_kitti_disparity(tmp_path / "x.png", np.full((2, 2), 300.0), np.ones((2, 2), bool))
   eight_bit = tmp_path / "eight.png"
   cv2.imwrite(str(eight_bit), np.full((4, 4), 7, np.uint8))

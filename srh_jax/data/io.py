@@ -170,7 +170,7 @@ def write_kitti_disparity(path, disparity, valid=None):
 
   Args:
     path: file path ending in .png.
-    disparity: (H, W) disparities in [0, 256).
+    disparity: (H, W) disparities in [0, 65535 / 256] (about 256 px).
     valid: optional bool (H, W); False pixels are stored as 0 (no ground truth). Defaults to
       the finite pixels.
 
@@ -185,10 +185,10 @@ def write_kitti_disparity(path, disparity, valid=None):
   if valid.shape != disparity.shape:
     raise ValueError(f"write_kitti_disparity({path}): valid {valid.shape} != disparity {disparity.shape}")
   values = disparity[valid]
-  if values.size and (values.min() < 0 or values.max() >= 65535.5 / 256):
+  if values.size and (values.min() < 0 or np.round(values.max() * 256) > 65535):
     raise ValueError(
-        f"write_kitti_disparity({path}): valid disparities must lie in [0, 256), got "
-        f"[{values.min()}, {values.max()}]")
+        f"write_kitti_disparity({path}): valid disparities must lie in [0, 65535 / 256] to fit the "
+        f"16-bit encoding, got [{values.min()}, {values.max()}]")
   # A valid pixel is never stored as 0, which would read back as "no ground truth".
   raw = np.zeros(disparity.shape, np.uint16)
   raw[valid] = np.maximum(np.round(values * 256), 1).astype(np.uint16)

@@ -1,8 +1,10 @@
 """Tests for srh_jax.data.pipeline: batches, shuffling and exact resumption."""
 
+import cv2
 import numpy as np
 import pytest
 
+from srh_jax.data import datasets
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
@@ -97,3 +99,24 @@ def test_empty_dataset_is_an_error():
   with pytest.raises(ValueError, match="dataset is empty"):
     pipeline.make_train_iterator([], batch_size=1, crop_size=(8, 8), seed=0,
                                  augment=transforms.default_augment_config())
+
+
+def test_files_on_disk_through_the_pipeline(tmp_path):
+  for sub in ("left", "right", "disparity"):
+    (tmp_path / sub).mkdir()
+  for i in range(3):
+    image = np.random.default_rng(i).integers(0, 256, (12, 20, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "left" / f"{i}.png"), image)
+    cv2.imwrite(str(tmp_path / "right" / f"{i}.png"), image)
+    disparity = np.full((12, 20), 3.0, np.float32)
+    disparity[0] = np.nan
+    np.save(tmp_path / "disparity" / f"{i}.npy", disparity)
+  config = datasets.default_data_config()
+  config.name, config.root = "folder", str(tmp_path)
+  it = pipeline.make_train_iterator(datasets.build(config, "train"), batch_size=3, crop_size=(16, 24), seed=0,
+                                    augment=config.augment, num_workers=0, max_disp=192)
+  batch = next(it)
+  assert batch["left"].shape == (3, 16, 24, 3)
+  # 12x20 images padded to the 16x24 crop: only the 11x20 pixels with ground truth are valid.
+  assert batch["valid"].sum(axis=(1, 2)).tolist() == [11 * 20] * 3
+  np.testing.assert_array_equal(batch["disparity"][batch["valid"]], 3.0)

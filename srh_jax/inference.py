@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from srh_jax import visualize
 from srh_jax.data import io
 from srh_jax.data import transforms
 from srh_jax.models import srhnet
@@ -159,13 +160,14 @@ def load_variables(path):
   return variables, meta["model"]
 
 
+@functools.lru_cache(maxsize=4)
 def random_variables(seed=0, **model_options):
   """Random variables in `SRHNet(**model_options)`'s layout, for timing and memory checks.
 
   Drawn directly from the tree's shapes (kernels normal with std 1/sqrt(fan_in), norm
   scales near 1, running variances in [1, 2]) without tracing the model, so they take
-  milliseconds where `SRHNet().init` compiles the network. Not the release's
-  initialisation: train from `SRHNet().init`.
+  seconds where `SRHNet().init` compiles the network; cached per arguments (the arrays are
+  immutable). Not the release's initialisation: train from `SRHNet().init`.
 
   Returns:
     {"params", "batch_stats"} of jax arrays.
@@ -477,8 +479,7 @@ def main(argv=None):
 
 
 def _write_color(path, disparity, vmax):
-  """Writes (H, W) disparity as a turbo colour-mapped PNG whose scale spans [0, vmax]."""
-  scaled = np.clip(disparity / max(float(vmax), 1e-6), 0, 1)
-  if not cv2.imwrite(path, cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8),
-                                             cv2.COLORMAP_TURBO)):
+  """Writes (H, W) disparity as a colour-mapped PNG whose scale spans [0, vmax]."""
+  rgb = visualize.colorize_disparity(disparity, vmin=0.0, vmax=float(vmax))
+  if not cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
     raise OSError(f"could not write {path}")

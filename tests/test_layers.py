@@ -1,0 +1,114 @@
+"""Single layers against direct NumPy definitions: transposed conv, cost map, ConvGRU."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srh_jax.models import convgru
+from srh_jax.models import cost
+from srh_jax.models import layers
+
+
+def _conv3x3_same(x, w, b):
+  """NumPy 3x3 stride-1 padding-1 correlation. x (H, W, Ci), w (3, 3, Ci, Co), b (Co,)."""
+  h, wd, _ = x.shape
+  xp = np.pad(x, ((1, 1), (1, 1), (0, 0)))
+  out = np.zeros((h, wd, w.shape[-1]), np.float64) + b
+  for dy in range(3):
+    for dx in range(3):
+      out += xp[dy:dy + h, dx:dx + wd] @ w[dy, dx]
+  return out
+
+
+def _group_norm(x, groups, scale, bias, eps=1e-5):
+  h, w, c = x.shape
+  g = x.reshape(h, w, groups, c // groups)
+  mean = g.mean(axis=(0, 1, 3), keepdims=True)
+  var = g.var(axis=(0, 1, 3), keepdims=True)
+  return ((g - mean) / np.sqrt(var + eps)).reshape(h, w, c) * scale + bias
+
+
+def test_conv_transpose_matches_scatter_add_definition():
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(5, 6, 3))
+  w_torch = rng.normal(size=(3, 4, 4, 4))  # PyTorch layout (Cin, Cout, kh, kw)
+  # Definition of a 4x4 stride-2 padding-1 transposed convolution: every input pixel
+  # scatters its kernel-weighted copy to out[2y - 1 + ky, 2x - 1 + kx].
+  out = np.zeros((10 + 2, 12 + 2, 4))
+  for y in range(5):
+    for xx in range(6):
+      for ky in range(4):
+        for kx in range(4):
+          out[2 * y + ky, 2 * xx + kx] += x[y, xx] @ w_torch[:, :, ky, kx]
+  expected = out[1:-1, 1:-1]
+  got = layers.conv_transpose(jnp.asarray(x[None], jnp.float32),
+                              jnp.asarray(w_torch.transpose(2, 3, 0, 1), jnp.float32), 2, 1)
+  assert got.shape == (1, 10, 12, 4)
+  np.testing.assert_allclose(np.asarray(got[0]), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_conv_transpose_3d_output_padding_shape_and_values():
+  rng = np.random.default_rng(1)
+  x = rng.normal(size=(3, 2, 2, 2))
+  w = rng.normal(size=(2, 1, 3, 3, 3))  # (Cin, Cout, k, k, k)
+  # PyTorch k=3, s=2, p=1, output_padding=1: out = 2 * in; out[2q - 1 + k] += ...
+  full = np.zeros((7, 5, 5, 1))
+  for idx in np.ndindex(3, 2, 2):
+    for k in np.ndindex(3, 3, 3):
+      o = tuple(2 * i + kk for i, kk in zip(idx, k))
+      full[o] += x[idx] @ w[:, :, k[0], k[1], k[2]]
+  expected = full[1:7, 1:5, 1:5]
+  got = layers.conv_transpose(jnp.asarray(x[None], jnp.float32),
+                              jnp.asarray(w.transpose(2, 3, 4, 0, 1), jnp.float32), 2, 1, 1)
+  assert got.shape == (1, 6, 4, 4, 1)
+  np.testing.assert_allclose(np.asarray(got[0]), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_cost_map_matches_numpy_construction():
+  rng = np.random.default_rng(2)
+  fl = rng.normal(size=(2, 3, 7, 4)).astype(np.float32)
+  fr = rng.normal(size=(2, 3, 7, 4)).astype(np.float32)
+  padded = cost.pad_right_features(jnp.asarray(fr), 9)
+  for i in (0, 1, 3, 6, 8):
+    expected = np.zeros((2, 3, 7, 8), np.float32)
+    for x in range(i, 7):
+      expected[:, :, x, :4] = fl[:, :, x]
+      expected[:, :, x, 4:] = fr[:, :, x - i]
+    got = jax.jit(cost.cost_map)(jnp.asarray(fl), padded, i)
+    np.testing.assert_array_equal(np.asarray(got), expected)
+
+
+def test_cost_volume_stacks_cost_maps():
+  rng = np.random.default_rng(3)
+  fl = jnp.asarray(rng.normal(size=(1, 2, 5, 3)), jnp.float32)
+  fr = jnp.asarray(rng.normal(size=(1, 2, 5, 3)), jnp.float32)
+  vol = cost.cost_volume(fl, fr, 4)
+  assert vol.shape == (1, 4, 2, 5, 6)
+  padded = cost.pad_right_features(fr, 4)
+  for i in range(4):
+    np.testing.assert_array_equal(np.asarray(vol[:, i]), np.asarray(cost.cost_map(fl, padded, i)))
+
+
+def test_convgru_matches_numpy_formula():
+  rng = np.random.default_rng(4)
+  cx, ch = 5, 16
+  x = rng.normal(size=(1, 6, 7, cx)).astype(np.float32)
+  h = rng.normal(size=(1, 6, 7, ch)).astype(np.float32)
+  cell = convgru.ConvGRU(ch)
+  params = cell.init(jax.random.key(0), x, h)["params"]
+  # Non-trivial norm affine parameters so that their sharing is exercised.
+  params["gn"] = {"scale": jnp.asarray(rng.normal(size=ch), jnp.float32),
+                  "bias": jnp.asarray(rng.normal(size=ch), jnp.float32)}
+  got = np.asarray(cell.apply({"params": params}, x, h))[0]
+
+  p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+  sigmoid = lambda v: 1 / (1 + np.exp(-v))
+  gn = lambda v: _group_norm(v, ch // 8, p["gn"]["scale"], p["gn"]["bias"])
+  x0, h0 = x[0].astype(np.float64), h[0].astype(np.float64)
+  gates = _conv3x3_same(np.concatenate([x0, h0], -1), p["ConvGates"]["kernel"],
+                        p["ConvGates"]["bias"])
+  r, u = sigmoid(gn(gates[..., :ch])), sigmoid(gn(gates[..., ch:]))
+  c = np.tanh(gn(_conv3x3_same(np.concatenate([x0, r * h0], -1), p["Conv_ct"]["kernel"],
+                               p["Conv_ct"]["bias"])))
+  expected = u * h0 + (1 - u) * c
+  np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)

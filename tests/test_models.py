@@ -1,0 +1,187 @@
+"""SRH-Net: the scanned sweep, rematerialisation modes, parameter counts, input checks."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srh_jax.models import aggregation
+from srh_jax.models import cost
+from srh_jax.models import srhnet
+
+SIZE = 256  # the smallest image the feature extractor accepts
+
+
+def _count(tree):
+  return sum(int(np.prod(a.shape)) for a in jax.tree.leaves(tree))
+
+
+class _Sweep(nn.Module):
+  """The recurrent sweep on its own, on small feature maps (the full model needs H >= 256)."""
+  remat: str = "none"
+  step: str = "srh"
+
+  def setup(self):
+    self.aggregator = {"srh": aggregation.SRHStep,
+                       "stacked_gru": aggregation.StackedGRUStep}[self.step]()
+
+  def __call__(self, f_left, f_right, num_steps, train):
+    return aggregation.recurrent_sweep(self, f_left, f_right, num_steps, remat=self.remat,
+                                       train=train)
+
+
+@pytest.fixture(scope="module")
+def sweep_inputs():
+  rng = np.random.default_rng(0)
+  fl = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
+  fr = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
+  params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(0), fl, fr, 7, True)["params"]
+  return fl, fr, params
+
+
+@pytest.mark.parametrize("step", ["srh", "stacked_gru"])
+def test_scan_equals_unrolled_python_loop(step, sweep_inputs):
+  fl, fr, _ = sweep_inputs
+  num_steps = 7
+  params = _Sweep(step=step).init(jax.random.key(1), fl, fr, num_steps, True)["params"]
+  scanned = _Sweep(step=step).apply({"params": params}, fl, fr, num_steps, True)
+
+  step_module = aggregation.SRHStep() if step == "srh" else aggregation.StackedGRUStep()
+  state = step_module.initial_state(fl)
+  padded = cost.pad_right_features(fr, num_steps)
+  outs = []
+  for i in range(num_steps):
+    state, out = step_module.apply({"params": params["aggregator"]}, state,
+                                   cost.cost_map(fl, padded, i), True)
+    outs.append(out)
+  unrolled = tuple(jnp.stack([o[k] for o in outs], axis=1) for k in range(len(outs[0])))
+  assert len(scanned) == len(unrolled) == (2 if step == "srh" else 1)
+  for a, b in zip(scanned, unrolled):
+    assert a.shape == (1, num_steps, 8, 12)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
+def test_remat_modes_give_same_outputs_and_gradients(sweep_inputs):
+  fl, fr, params = sweep_inputs
+  weights = jnp.asarray(np.random.default_rng(1).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
+
+  def loss(p, fl, remat):
+    outs = _Sweep(remat=remat).apply({"params": p}, fl, fr, 7, True)
+    return sum(jnp.sum(o * w) for o, w in zip(outs, weights))
+
+  results = {}
+  for remat in aggregation.REMAT_MODES:
+    assert jax.tree.structure(
+        _Sweep(remat=remat).init(jax.random.key(0), fl, fr, 7, True)["params"]) == \
+        jax.tree.structure(params)
+    value, grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=2)(
+        params, fl, remat)
+    results[remat] = (value, grads)
+  ref_value, ref_grads = results["none"]
+  for remat in ("step", "nested"):
+    value, grads = results[remat]
+    np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads)):
+      # Float32 rounding differs between the orderings; scale the bound to the gradient.
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
+                                 atol=1e-5 * float(jnp.max(jnp.abs(b))))
+
+
+def test_nested_remat_handles_a_prime_number_of_steps(sweep_inputs):
+  fl, fr, params = sweep_inputs
+  # 5 steps run as 3 chunks of 2: the padded step must leave states and outputs alone.
+  run = lambda remat: jax.jit(_Sweep(remat=remat).apply, static_argnums=(3, 4))(
+      {"params": params}, fl, fr, 5, True)
+  for x, y in zip(run("nested"), run("none")):
+    assert x.shape == (1, 5, 8, 12)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def srh_model():
+  model = srhnet.SRHNet(max_disp=16)
+  rng = np.random.default_rng(2)
+  left = jnp.asarray(rng.normal(size=(1, SIZE, SIZE, 3)), jnp.float32)
+  right = jnp.roll(left, -3, axis=2)
+  variables = jax.jit(model.init)(jax.random.key(0), left, right)
+  disp = jax.jit(model.apply)(variables, left, right)
+  return model, variables, left, right, disp
+
+
+def test_parameter_counts_match_the_release(srh_model):
+  _, variables, _, _, _ = srh_model
+  params = variables["params"]
+  assert _count(params) == 4_641_938
+  assert _count(params["feature"]) == 3_339_552
+  agg = params["aggregator"]
+  assert _count(agg) == 1_302_386
+  expected = {"gru1a": 83_104, "gru2a": 55_456, "gru3a": 124_656, "gru1b": 124_656,
+              "gru4a": 221_504, "gru2b": 221_504, "head1": 2_393, "head2": 2_393}
+  assert {k: _count(agg[k]) for k in expected} == expected
+  # BatchNorm buffers live in batch_stats, the aggregation has none (GroupNorm only).
+  assert set(variables["batch_stats"]) == {"feature"}
+
+
+def test_eval_and_train_outputs(srh_model):
+  model, variables, left, right, disp = srh_model
+  assert disp.shape == (1, SIZE, SIZE) and disp.dtype == jnp.float32
+  assert float(disp.min()) >= 0 and float(disp.max()) <= 16
+  (d1, d2), updates = jax.jit(
+      lambda v, l, r: model.apply(v, l, r, train=True, mutable=["batch_stats"]))(
+          variables, left, right)
+  assert d1.shape == d2.shape == (1, SIZE, SIZE)
+  assert jax.tree.structure(updates["batch_stats"]) == jax.tree.structure(
+      variables["batch_stats"])
+  old = variables["batch_stats"]["feature"]["firstconv_0"]["bn"]["mean"]
+  new = updates["batch_stats"]["feature"]["firstconv_0"]["bn"]["mean"]
+  assert not np.allclose(np.asarray(old), np.asarray(new))
+
+
+def test_variables_serve_a_different_max_disp(srh_model):
+  _, variables, left, right, disp16 = srh_model
+  wide = srhnet.SRHNet(max_disp=32)
+  assert jax.tree.structure(jax.eval_shape(wide.init, jax.random.key(0), left, right)) == \
+      jax.tree.structure(variables)
+  disp32 = jax.jit(wide.apply)(variables, left, right)
+  assert disp32.shape == disp16.shape
+  assert float(disp32.max()) <= 32 and np.all(np.isfinite(np.asarray(disp32)))
+  # A wider sweep re-weights the same recurrence: the outputs differ, the weights serve both.
+  assert not np.allclose(np.asarray(disp16), np.asarray(disp32))
+
+
+def test_streaming_model_equals_volume_model(srh_model):
+  _, variables, left, right, vol = srh_model
+  stream = jax.jit(srhnet.SRHNet(max_disp=16, regression="streaming").apply)(
+      variables, left, right)
+  assert float(jnp.max(jnp.abs(vol - stream))) < 1e-3
+
+
+@pytest.mark.parametrize("kwargs,shape,match", [
+    ({}, (1, 250, 256, 3), "multiples of 16"),
+    ({}, (1, 240, 576, 3), "at least 256"),
+    ({}, (1, 256, 256, 1), r"\(B, H, W, 3\)"),
+    ({"max_disp": 30}, (1, 256, 256, 3), "multiple of 4"),
+    ({"aggregation": "psm"}, (1, 256, 256, 3), "aggregation must be one of"),
+    ({"remat": "full"}, (1, 256, 256, 3), "remat must be one of"),
+])
+def test_bad_inputs_raise_value_errors(kwargs, shape, match):
+  x = jnp.zeros(shape)
+  with pytest.raises(ValueError, match=match):
+    jax.eval_shape(srhnet.SRHNet(**kwargs).init, jax.random.key(0), x, x)
+
+
+def test_left_right_shape_mismatch_is_an_error():
+  with pytest.raises(ValueError, match="differ in shape"):
+    jax.eval_shape(srhnet.SRHNet().init, jax.random.key(0), jnp.zeros((1, 256, 256, 3)),
+                   jnp.zeros((1, 256, 272, 3)))
+
+
+@pytest.mark.parametrize("name,heads", [("stacked_gru", 1), ("cnn3d", 3)])
+def test_ablation_aggregators_run(name, heads):
+  model = srhnet.SRHNet(max_disp=8, aggregation=name)
+  x = jnp.asarray(np.random.default_rng(3).normal(size=(1, SIZE, SIZE, 3)), jnp.float32)
+  shapes = jax.eval_shape(
+      lambda: model.apply(model.init(jax.random.key(0), x, x), x, x, train=True,
+                          mutable=["batch_stats"])[0])
+  assert len(shapes) == heads and all(s.shape == (1, SIZE, SIZE) for s in shapes)

@@ -1,0 +1,61 @@
+"""Regression: the volume form against a NumPy reference, streaming against volume."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srh_jax.models import regression
+
+
+def _linear_resize_axis(a, axis, out):
+  """PyTorch's linear interpolation with align_corners=False along one axis."""
+  n = a.shape[axis]
+  src = np.maximum((np.arange(out) + 0.5) * n / out - 0.5, 0)
+  lo = np.minimum(np.floor(src).astype(int), n - 1)
+  hi = np.minimum(lo + 1, n - 1)
+  w = (src - lo).reshape([-1 if d == axis else 1 for d in range(a.ndim)])
+  return np.take(a, lo, axis) * (1 - w) + np.take(a, hi, axis) * w
+
+
+def test_volume_regression_matches_numpy_trilinear_soft_argmin():
+  rng = np.random.default_rng(0)
+  costs = rng.normal(size=(2, 5, 4, 6)) * 3
+  max_disp, height, width = 16, 16, 24
+  up = costs
+  for axis, out in ((1, max_disp + 1), (2, height), (3, width)):
+    up = _linear_resize_axis(up, axis, out)
+  logits = -up - (-up).max(axis=1, keepdims=True)
+  p = np.exp(logits) / np.exp(logits).sum(axis=1, keepdims=True)
+  expected = (p * np.arange(max_disp + 1)[None, :, None, None]).sum(1)
+  got = regression.volume(jnp.asarray(costs, jnp.float32), max_disp, height, width)
+  np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-4, atol=1e-4)
+
+
+def test_sharp_minimum_regresses_to_its_disparity():
+  # A single low-cost plane j at 1/4 scale maps to full-resolution disparity near
+  # (j + 0.5) * (D + 1) / n - 0.5.
+  n, max_disp = 13, 48
+  costs = np.full((1, n, 4, 4), 100.0, np.float32)
+  costs[:, 6] = -100.0
+  got = np.asarray(regression.volume(jnp.asarray(costs), max_disp, 16, 16))
+  centre = (6 + 0.5) * (max_disp + 1) / n - 0.5
+  np.testing.assert_allclose(got, centre, atol=0.6)
+
+
+@pytest.mark.parametrize("max_disp,n", [(32, 9), (48, 13), (192, 49)])
+def test_streaming_equals_volume(max_disp, n):
+  rng = np.random.default_rng(max_disp)
+  costs = jnp.asarray(rng.normal(size=(2, n, 8, 12)) * 4, jnp.float32)
+  vol = regression.volume(costs, max_disp, 32, 48)
+  stream = jax.jit(regression.streaming, static_argnums=(1, 2, 3))(costs, max_disp, 32, 48)
+  assert float(jnp.max(jnp.abs(vol - stream))) < 1e-3
+
+
+def test_streaming_gradient_equals_volume_gradient():
+  rng = np.random.default_rng(5)
+  costs = jnp.asarray(rng.normal(size=(1, 9, 4, 4)), jnp.float32)
+  g_vol = jax.grad(lambda c: jnp.sum(regression.volume(c, 32, 16, 16) ** 2))(costs)
+  g_stream = jax.grad(lambda c: jnp.sum(regression.streaming(c, 32, 16, 16) ** 2))(costs)
+  assert np.all(np.isfinite(np.asarray(g_stream)))
+  np.testing.assert_allclose(np.asarray(g_stream), np.asarray(g_vol), rtol=1e-3, atol=1e-3)

@@ -1,0 +1,63 @@
+"""Every knob of training and evaluation; the other configs import this one and edit it.
+
+  python train.py --config=configs/default.py --workdir=/tmp/srh --config.batch_size=2
+
+Values here are the paper's Scene Flow recipe (see configs/sceneflow.py for the data).
+"""
+
+import ml_collections
+
+from srh_jax.data import datasets
+
+
+def get_config():
+  """Returns the default ml_collections.ConfigDict."""
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+
+  # Model (srh_jax.models.SRHNet fields); max_disp is the disparity range D of training.
+  config.max_disp = 192
+  config.model = ml_collections.ConfigDict()
+  config.model.aggregation = "srh"  # "srh", "stacked_gru" or "cnn3d"
+  config.model.remat = "step"  # "none", "step" or "nested"
+  config.model.regression = "volume"  # "volume" or "streaming"
+  config.model.dtype = "float32"  # "float32" or "bfloat16"
+
+  # Data: which dataset, where it lives, augmentation (srh_jax.data.datasets).
+  config.data = datasets.default_data_config()
+  config.train_split = "train"
+  config.eval_split = "test"
+  config.crop_size = (256, 576)  # (height, width), multiples of 16, each >= 256
+  config.batch_size = 3  # global, over all devices and hosts
+  config.num_workers = 0  # data-loading worker processes (0: in the main process)
+
+  # Optimisation: Adam, optionally piecewise-constant learning rate, optional clipping.
+  config.num_epochs = 10
+  config.num_train_steps = -1  # > 0 overrides num_epochs
+  config.learning_rate = 1e-3
+  config.lr_drop_epochs = ()  # epochs after which the learning rate is multiplied by lr_drop_factor
+  config.lr_drop_factor = 0.1
+  config.adam_b1 = 0.9
+  config.adam_b2 = 0.999
+  config.grad_clip_norm = 0.0  # > 0 clips the global gradient norm
+  # One weight per head: (d1, d2) for "srh"; (d,) for "stacked_gru"; (d1, d2, d3) for "cnn3d".
+  config.loss_weights = (0.4, 1.2)
+
+  # Initialisation for fine-tuning: a checkpoint directory whose params and batch_stats are
+  # loaded (the optimizer starts afresh); "" trains from scratch.
+  config.init_checkpoint = ""
+
+  # Logging, evaluation and checkpoints (steps are optimizer steps).
+  config.log_every_steps = 50
+  config.eval_every_steps = 5000  # 0: only at the end
+  config.num_eval_images = 200  # images evaluated during training (-1: the whole split)
+  config.num_eval_images_to_log = 3  # disparity and error images written to TensorBoard
+  config.eval_max_disp = -1  # disparity range at test time (-1: max_disp)
+  config.eval_aggregate = "pooled"  # top-level metrics: "pooled" over pixels or "mean_over_images"
+  config.checkpoint_every_steps = 2000
+  config.keep_checkpoints = 3
+  config.progress_bar = True
+
+  # Multi-host: call jax.distributed.initialize() (cluster settings from the environment).
+  config.distributed = False
+  return config

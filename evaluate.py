@@ -1,0 +1,39 @@
+"""Evaluates a checkpoint at full resolution on the dataset and split of a config.
+
+  python evaluate.py --config=configs/sceneflow.py --config.data.root=/data/SceneFlow \
+      --checkpoint=runs/sceneflow --output_dir=out/sceneflow_test [--save_predictions]
+
+Writes OUT/metrics.json, OUT/per_image.csv and, with --save_predictions, OUT/predictions/ (PFM and
+colour-mapped PNG). The test-time disparity range is --config.eval_max_disp (default: max_disp).
+"""
+
+from absl import app
+from absl import flags
+from ml_collections import config_flags
+
+from srh_jax import eval_lib
+
+_CHECKPOINT = flags.DEFINE_string(
+    "checkpoint", None, "A training workdir, its checkpoints folder or one step's folder.",
+    required=True)
+_OUTPUT_DIR = flags.DEFINE_string("output_dir", None, "Folder for the results.", required=True)
+_SAVE_PREDICTIONS = flags.DEFINE_bool("save_predictions", False,
+                                      "Write each prediction as PFM and colour-mapped PNG.")
+_NUM_IMAGES = flags.DEFINE_integer("num_images", -1,
+                                   "Evaluate this many evenly spaced images (-1: all).")
+config_flags.DEFINE_config_file("config", "configs/synthetic.py", "Configuration file.",
+                                lock_config=True)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  summary = eval_lib.evaluate_checkpoint(flags.FLAGS.config, _CHECKPOINT.value, _OUTPUT_DIR.value,
+                                         num_images=_NUM_IMAGES.value,
+                                         save_predictions=_SAVE_PREDICTIONS.value)
+  print(", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad2", "bad3", "d1")),
+        f"({summary['num_images']} images, {summary['protocol']['aggregate']})")
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,174 @@
+"""Evaluation at full resolution: metrics over a dataset split, per-image records, predictions.
+
+  python evaluate.py --config=configs/sceneflow.py --checkpoint=runs/sceneflow --output_dir=out
+
+Each image is run as `srh_jax.predict` runs it (standardised, zero-padded at the top and left to
+the model's grid, cropped back). Metrics follow srh_jax/metrics.py: the "all" mask is
+valid & gt < max_disp, the "noc/" mask adds non-occluded where the dataset has occlusion masks;
+aggregates are both pooled over pixels and averaged over images, and metrics.json says which one
+its top-level numbers are (config.eval_aggregate).
+"""
+
+import csv
+import json
+import os
+
+from absl import logging
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+
+from srh_jax import checkpoints
+from srh_jax import inference
+from srh_jax import metrics
+from srh_jax import visualize
+from srh_jax.data import datasets
+from srh_jax.data import io
+
+AGGREGATES = ("pooled", "mean_over_images")
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def model_options(config):
+  """The `SRHNet` fields of config.model (all but max_disp), as `predict` takes them."""
+  if config.model.dtype not in DTYPES:
+    raise ValueError(f"config.model.dtype must be one of {tuple(DTYPES)}, got {config.model.dtype!r}")
+  return {"aggregation": config.model.aggregation, "remat": config.model.remat,
+          "regression": config.model.regression, "dtype": DTYPES[config.model.dtype]}
+
+
+def image_indices(num_available, num_images):
+  """Which images to evaluate: all if num_images < 0 (or too many), else evenly spaced ones."""
+  if num_images < 0 or num_images >= num_available:
+    return list(range(num_available))
+  return sorted(set(np.linspace(0, num_available - 1, num_images).round().astype(int).tolist()))
+
+
+def evaluate(variables, dataset, *, model_options, max_disp, num_images=-1, on_prediction=None,
+             progress=True):
+  """Predicts every selected image of `dataset` and accumulates the metrics.
+
+  Args:
+    variables: model variables ({"params", "batch_stats"}).
+    dataset: sequence of samples ("left", "right", "disparity", "valid", optional "nocc", "name").
+    model_options: `SRHNet` fields other than max_disp (aggregation, regression, dtype, ...).
+    max_disp: disparity range at test time; also the metrics' gt < max_disp mask.
+    num_images: how many images (evenly spaced over the split); -1 for all.
+    on_prediction: optional callback(position, sample, prediction (H, W) float32).
+    progress: show a progress bar.
+
+  Returns:
+    metrics.Accumulator holding one record per image.
+  """
+  accumulator = metrics.Accumulator(max_disp=max_disp)
+  indices = image_indices(len(dataset), num_images)
+  for position, index in enumerate(tqdm.tqdm(indices, unit="image", disable=not progress)):
+    sample = dataset[index]
+    prediction = inference.predict(variables, sample["left"], sample["right"], max_disp=max_disp,
+                                   **model_options)
+    accumulator.update(prediction, sample["disparity"], sample["valid"], nocc=sample.get("nocc"),
+                       name=sample["name"])
+    if on_prediction is not None:
+      on_prediction(position, sample, prediction)
+  return accumulator
+
+
+def summarize(accumulator, *, dataset, split, max_disp, aggregate="pooled"):
+  """The content of metrics.json.
+
+  Args:
+    accumulator: metrics.Accumulator after `evaluate`.
+    dataset, split: names, recorded as given.
+    max_disp: the test-time disparity range.
+    aggregate: "pooled" or "mean_over_images": which aggregate the top-level numbers are.
+
+  Returns:
+    dict: "dataset", "split", "num_images", "max_disp", the metrics ("epe", "bad1", "bad2",
+    "bad3", "d1", and "noc/..." where occlusion masks exist) of `aggregate`, both aggregates under
+    "pooled" and "mean_over_images", and "protocol" describing masks and aggregation.
+  """
+  if aggregate not in AGGREGATES:
+    raise ValueError(f"config.eval_aggregate must be one of {AGGREGATES}, got {aggregate!r}")
+  both = {"pooled": accumulator.pooled(), "mean_over_images": accumulator.mean_over_images()}
+  summary = {"dataset": dataset, "split": split, "num_images": len(accumulator),
+             "max_disp": int(max_disp)}
+  summary.update(both[aggregate])
+  summary.update(both)
+  summary["protocol"] = {
+      "mask": f"all: valid ground truth with gt < {max_disp}; noc/: also non-occluded (only "
+              "where the dataset has occlusion masks)",
+      "aggregate": (f"top-level metrics are {aggregate}: " +
+                    ("pooled over all pixels of all images" if aggregate == "pooled" else
+                     "computed per image, then averaged over images")),
+      "units": "epe in px; bad1, bad2, bad3 (error > 1, 2, 3 px) and d1 (> 3 px and > 5% of gt) "
+               "in percent",
+      "resolution": "full; images zero-padded at top and left to multiples of 16 (>= 256), "
+                    "prediction cropped back",
+  }
+  return summary
+
+
+def _file_stem(name):
+  """A sample name as a flat file name."""
+  return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def write_per_image_csv(path, records):
+  """Writes the per-image records (name, metrics, pixel counts) as CSV."""
+  fields = ["name"] + sorted({k for r in records for k in r} - {"name"})
+  with open(path, "w", newline="") as f:
+    writer = csv.DictWriter(f, fieldnames=fields)
+    writer.writeheader()
+    writer.writerows(records)
+
+
+def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_predictions=False,
+                        progress=True):
+  """Evaluates a training checkpoint on config.data / config.eval_split and writes the results.
+
+  Writes output_dir/metrics.json (`summarize`), output_dir/per_image.csv and, with
+  save_predictions, output_dir/predictions/<name>.pfm (float32 disparity) and <name>.png (colour
+  map over [0, max_disp]).
+
+  Args:
+    config: ConfigDict of configs/default.py (data, eval_split, model, max_disp, eval_max_disp,
+      eval_aggregate).
+    checkpoint: a run's workdir, its checkpoints folder, or one step's folder.
+    output_dir: where to write (created).
+    num_images: -1 for the whole split, else that many evenly spaced images.
+    save_predictions: also write each prediction.
+    progress: show a progress bar.
+
+  Returns:
+    the metrics.json dict.
+  """
+  options = model_options(config)
+  max_disp = config.eval_max_disp if config.eval_max_disp > 0 else config.max_disp
+  if max_disp % 4:
+    raise ValueError(f"config.eval_max_disp must be a multiple of 4, got {max_disp}")
+  variables, step = checkpoints.load_variables(checkpoint)
+  dataset = datasets.build(config.data, config.eval_split)
+  os.makedirs(output_dir, exist_ok=True)
+  prediction_dir = os.path.join(output_dir, "predictions")
+  if save_predictions:
+    os.makedirs(prediction_dir, exist_ok=True)
+
+  def save(position, sample, prediction):
+    del position
+    stem = os.path.join(prediction_dir, _file_stem(sample["name"]))
+    io.write_pfm(stem + ".pfm", prediction)
+    visualize.write_png(stem + ".png", visualize.colorize_disparity(prediction, 0, max_disp))
+
+  logging.info("Evaluating %s (step %d) on %s/%s, max_disp %d", checkpoint, step, config.data.name,
+               config.eval_split, max_disp)
+  accumulator = evaluate(variables, dataset, model_options=options, max_disp=max_disp,
+                         num_images=num_images, on_prediction=save if save_predictions else None,
+                         progress=progress)
+  summary = summarize(accumulator, dataset=config.data.name, split=config.eval_split,
+                      max_disp=max_disp, aggregate=config.eval_aggregate)
+  summary["checkpoint"] = os.path.abspath(checkpoint)
+  summary["checkpoint_step"] = step
+  with open(os.path.join(output_dir, "metrics.json"), "w") as f:
+    json.dump(summary, f, indent=2)
+  write_per_image_csv(os.path.join(output_dir, "per_image.csv"), accumulator.records)
+  return summary

@@ -1,0 +1,453 @@
+"""Training of SRH-Net: `train_and_evaluate(config, workdir)` and the pure, jitted `train_step`.
+
+  python train.py --config=configs/synthetic.py --workdir=/tmp/srh_synthetic
+
+The batch is sharded over a mesh of all devices and the state replicated (srh_jax/sharding.py),
+so BatchNorm statistics and gradients span the global batch. The workdir receives:
+  checkpoints/       orbax checkpoints (train state, config, data iterator state); a run started
+                     on a workdir that has one resumes from the latest, exactly.
+  metrics.jsonl      one JSON object per logged step (means over the steps since the last log).
+  eval_metrics.jsonl one JSON object per evaluation.
+  tensorboard/       event files: training scalars, evaluation scalars, disparity and error images.
+SIGINT or SIGTERM saves a checkpoint after the current step and returns; a second SIGINT aborts.
+A non-finite loss or gradient stops the run with FloatingPointError, saving nothing more.
+"""
+
+import dataclasses
+import functools
+import json
+import os
+import signal
+import time
+from typing import Any
+
+from absl import logging
+import flax.struct
+import grain
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import tensorboardX
+import tqdm
+
+from srh_jax import checkpoints
+from srh_jax import eval_lib
+from srh_jax import losses
+from srh_jax import sharding
+from srh_jax import visualize
+from srh_jax.data import datasets
+from srh_jax.data import pipeline
+from srh_jax.models import srhnet
+
+NUM_HEADS = {"srh": 2, "stacked_gru": 1, "cnn3d": 3}
+
+
+@flax.struct.dataclass
+class TrainState:
+  """What a checkpoint holds: step count, model variables and optimizer state."""
+  step: jax.Array
+  params: Any
+  batch_stats: Any
+  opt_state: Any
+
+
+def check_config(config):
+  """Raises ValueError, naming the config field, for settings the training cannot run with."""
+  if config.model.aggregation not in NUM_HEADS:
+    raise ValueError(f"config.model.aggregation must be one of {tuple(NUM_HEADS)}, got "
+                     f"{config.model.aggregation!r}")
+  heads = NUM_HEADS[config.model.aggregation]
+  if len(config.loss_weights) != heads:
+    raise ValueError(f"config.loss_weights = {tuple(config.loss_weights)} has {len(config.loss_weights)} "
+                     f"entries but aggregation {config.model.aggregation!r} has {heads} heads; give "
+                     "one weight per head (e.g. 0.4,1.2 for srh; 1.0 for stacked_gru; 0.5,0.7,1.0 "
+                     "for cnn3d)")
+  if config.max_disp <= 0 or config.max_disp % 4:
+    raise ValueError(f"config.max_disp must be a positive multiple of 4, got {config.max_disp}")
+  if len(config.crop_size) != 2 or any(s % 16 or s < 256 for s in config.crop_size):
+    raise ValueError(f"config.crop_size = {tuple(config.crop_size)} must be (height, width), each a "
+                     "multiple of 16 and at least 256 (the model's smallest input)")
+  if config.batch_size <= 0:
+    raise ValueError(f"config.batch_size must be positive, got {config.batch_size}")
+  if config.num_train_steps <= 0 and config.num_epochs <= 0:
+    raise ValueError("set config.num_train_steps or config.num_epochs to a positive number")
+  for field in ("log_every_steps", "checkpoint_every_steps"):
+    if config[field] <= 0:
+      raise ValueError(f"config.{field} must be positive, got {config[field]}")
+  eval_lib.model_options(config)
+
+
+def num_train_steps(config, steps_per_epoch):
+  """config.num_train_steps if positive, else config.num_epochs epochs."""
+  if config.num_train_steps > 0:
+    return int(config.num_train_steps)
+  return int(config.num_epochs * steps_per_epoch)
+
+
+def create_learning_rate_schedule(config, steps_per_epoch):
+  """Piecewise-constant: config.learning_rate, times config.lr_drop_factor after each of
+  config.lr_drop_epochs (converted to steps).
+
+  Returns:
+    an optax schedule, step -> learning rate.
+  """
+  boundaries = {}
+  for epoch in config.lr_drop_epochs:
+    step = int(round(epoch * steps_per_epoch))
+    boundaries[step] = boundaries.get(step, 1.0) * config.lr_drop_factor
+  return optax.piecewise_constant_schedule(config.learning_rate, boundaries)
+
+
+def create_optimizer(config, schedule):
+  """Adam (config.adam_b1, adam_b2) with `schedule`, after optional global-norm clipping."""
+  tx = optax.adam(schedule, b1=config.adam_b1, b2=config.adam_b2)
+  if config.grad_clip_norm > 0:
+    tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
+  return tx
+
+
+def create_train_state(rng, *, model, tx, image_size):
+  """Initialises the model on a (1, h, w, 3) input and the optimizer.
+
+  Args:
+    rng: jax.random key.
+    model: the SRHNet.
+    tx: the optax optimizer.
+    image_size: (h, w) of the init input (the training crop).
+
+  Returns:
+    TrainState at step 0.
+  """
+  dummy = jnp.zeros((1, *image_size, 3), jnp.float32)
+  variables = model.init(rng, dummy, dummy)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
+                    batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]))
+
+
+def compute_loss(params, batch_stats, batch, *, model, max_disp, loss_weights):
+  """The training loss of a batch, with the BatchNorm statistics of that batch.
+
+  Args:
+    params, batch_stats: the model variables.
+    batch: {"left", "right": (B, h, w, 3) standardised float32; "disparity": (B, h, w) float32;
+      "valid": (B, h, w) bool}.
+    model: the SRHNet (training max_disp).
+    max_disp: the loss covers valid pixels with 0 < gt < max_disp.
+    loss_weights: one weight per head.
+
+  Returns:
+    (loss, (per-head unweighted losses, (B, h, w) disparity of the last head, new batch_stats)).
+  """
+  outs, updates = model.apply({"params": params, "batch_stats": batch_stats}, batch["left"],
+                              batch["right"], train=True, mutable=["batch_stats"])
+  total, partials = losses.disparity_loss(outs, batch["disparity"], batch["valid"],
+                                          max_disp=max_disp, weights=loss_weights)
+  return total, (partials, outs[-1], updates["batch_stats"])
+
+
+def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights):
+  """One optimizer step on a batch (pure; jit it with the model and optimizer bound).
+
+  Args:
+    state: TrainState.
+    batch: as for `compute_loss`.
+    model: the SRHNet (training max_disp).
+    tx: the optax optimizer.
+    schedule: the learning-rate schedule (for the metrics).
+    max_disp: the loss covers valid pixels with 0 < gt < max_disp.
+    loss_weights: one weight per head.
+
+  Returns:
+    (new state, metrics): float32 scalars "loss", "loss_d1", ... (one unweighted loss per head),
+    "epe" (last head, over the loss mask), "grad_norm" and "learning_rate" (of this step).
+  """
+  loss_fn = functools.partial(compute_loss, batch_stats=state.batch_stats, batch=batch,
+                              model=model, max_disp=max_disp, loss_weights=loss_weights)
+  (loss, (partials, disparity, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+      state.params)
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+  metrics = {"loss": loss,
+             "epe": losses.end_point_error(disparity, batch["disparity"], batch["valid"], max_disp),
+             "grad_norm": optax.global_norm(grads),
+             "learning_rate": jnp.asarray(schedule(state.step), jnp.float32)}
+  for i, partial in enumerate(partials):
+    metrics[f"loss_d{i + 1}"] = partial
+  new_state = TrainState(step=state.step + 1, params=params, batch_stats=batch_stats,
+                         opt_state=opt_state)
+  return new_state, metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class _Setup:
+  """Everything the jitted functions depend on (hashable, so that they are built once)."""
+  max_disp: int
+  model_options: tuple
+  loss_weights: tuple
+  learning_rate: float
+  lr_drop_epochs: tuple
+  lr_drop_factor: float
+  adam_b1: float
+  adam_b2: float
+  grad_clip_norm: float
+  crop_size: tuple
+  steps_per_epoch: int
+  mesh: jax.sharding.Mesh
+
+
+@dataclasses.dataclass(frozen=True)
+class Programs:
+  """The model, optimizer and the jitted init and train step of one setup."""
+  model: srhnet.SRHNet
+  tx: optax.GradientTransformation
+  schedule: Any
+  init: Any  # rng -> replicated TrainState
+  train_step: Any  # (state, sharded batch) -> (state, metrics); the state is donated
+
+
+@functools.lru_cache(maxsize=8)
+def _build_programs(setup):
+  config = ml_collections.ConfigDict(
+      {k: getattr(setup, k) for k in ("learning_rate", "lr_drop_epochs", "lr_drop_factor",
+                                      "adam_b1", "adam_b2", "grad_clip_norm")})
+  schedule = create_learning_rate_schedule(config, setup.steps_per_epoch)
+  tx = create_optimizer(config, schedule)
+  model = srhnet.SRHNet(max_disp=setup.max_disp, **dict(setup.model_options))
+  replicated = sharding.replicated(setup.mesh)
+  init = jax.jit(functools.partial(create_train_state, model=model, tx=tx,
+                                   image_size=setup.crop_size), out_shardings=replicated)
+  step_fn = functools.partial(train_step, model=model, tx=tx, schedule=schedule,
+                              max_disp=setup.max_disp, loss_weights=setup.loss_weights)
+  step_fn = jax.jit(step_fn, in_shardings=(replicated, sharding.batch_sharding(setup.mesh)),
+                    out_shardings=(replicated, replicated), donate_argnums=0)
+  return Programs(model=model, tx=tx, schedule=schedule, init=init, train_step=step_fn)
+
+
+def make_programs(config, steps_per_epoch, mesh):
+  """The model, optimizer, jitted init and jitted train step for a config on a mesh.
+
+  Built once per distinct setup and process, so that repeated `train_and_evaluate` calls
+  (resuming, tests, sweeps) reuse the compiled programs.
+
+  Args:
+    config: the training ConfigDict.
+    steps_per_epoch: optimizer steps per epoch (for the learning-rate schedule).
+    mesh: the data-parallel mesh.
+
+  Returns:
+    Programs.
+  """
+  return _build_programs(_Setup(
+      max_disp=int(config.max_disp),
+      model_options=tuple(sorted(eval_lib.model_options(config).items())),
+      loss_weights=tuple(float(w) for w in config.loss_weights),
+      learning_rate=float(config.learning_rate),
+      lr_drop_epochs=tuple(float(e) for e in config.lr_drop_epochs),
+      lr_drop_factor=float(config.lr_drop_factor), adam_b1=float(config.adam_b1),
+      adam_b2=float(config.adam_b2), grad_clip_norm=float(config.grad_clip_norm),
+      crop_size=tuple(int(c) for c in config.crop_size), steps_per_epoch=int(steps_per_epoch),
+      mesh=mesh))
+
+
+def _host_variables(state):
+  """This process's copy of the replicated variables, as numpy (evaluation runs per process)."""
+  to_host = lambda a: np.asarray(a.addressable_data(0))
+  return {"params": jax.tree.map(to_host, state.params),
+          "batch_stats": jax.tree.map(to_host, state.batch_stats)}
+
+
+def _init_from_checkpoint(state, path, mesh):
+  """Replaces the state's params and batch_stats by those of checkpoint `path` (fine-tuning)."""
+  variables, step = checkpoints.load_variables(path)
+  for key in ("params", "batch_stats"):
+    expected, found = jax.tree.structure(getattr(state, key)), jax.tree.structure(variables[key])
+    if expected != found:
+      raise ValueError(f"config.init_checkpoint = {path!r} holds {key} of another model than "
+                       "config.model describes (check config.model.aggregation)")
+  variables = jax.device_put(variables, sharding.replicated(mesh))
+  logging.info("Initialised params and batch_stats from %s (step %d)", path, step)
+  return state.replace(params=variables["params"], batch_stats=variables["batch_stats"])
+
+
+class _StopRequest:
+  """Turns SIGINT / SIGTERM into a flag checked between steps (a second SIGINT aborts)."""
+
+  def __init__(self):
+    self.signal = None
+    self._previous = {}
+
+  def __enter__(self):
+    for sig in (signal.SIGINT, signal.SIGTERM):
+      self._previous[sig] = signal.signal(sig, self._handle)
+    return self
+
+  def _handle(self, signum, frame):
+    if self.signal is not None and signum == signal.SIGINT:
+      raise KeyboardInterrupt
+    self.signal = signum
+    logging.warning("Received %s: saving a checkpoint after this step",
+                    signal.Signals(signum).name)
+
+  def __exit__(self, *exc):
+    for sig, handler in self._previous.items():
+      signal.signal(sig, handler)
+
+
+def _truncate_jsonl(path, last_step):
+  """Drops records beyond `last_step` (logged after the checkpoint a resumed run starts from)."""
+  if not os.path.exists(path):
+    return
+  with open(path) as f:
+    records = [line for line in f if line.strip() and json.loads(line)["step"] <= last_step]
+  with open(path, "w") as f:
+    f.writelines(records)
+
+
+def _append_jsonl(path, record):
+  with open(path, "a") as f:
+    f.write(json.dumps(record) + "\n")
+
+
+def _evaluate(config, state, dataset, step, writer, workdir):
+  """Evaluates on config.num_eval_images of the eval split; logs scalars and images."""
+  max_disp = config.eval_max_disp if config.eval_max_disp > 0 else config.max_disp
+  logged = {}
+
+  def keep_images(i, sample, prediction):
+    if i < config.num_eval_images_to_log:
+      logged[i] = (sample, prediction)
+
+  accumulator = eval_lib.evaluate(
+      _host_variables(state), dataset, model_options=eval_lib.model_options(config),
+      max_disp=max_disp, num_images=config.num_eval_images, on_prediction=keep_images,
+      progress=False)
+  summary = eval_lib.summarize(accumulator, dataset=config.data.name, split=config.eval_split,
+                               max_disp=max_disp, aggregate=config.eval_aggregate)
+  if jax.process_index() == 0:
+    scalars = {k: v for k, v in summary.items() if isinstance(v, float)}
+    _append_jsonl(os.path.join(workdir, "eval_metrics.jsonl"), {"step": step, **scalars})
+    for name, value in scalars.items():
+      writer.add_scalar(f"eval/{name}", value, step)
+    for i, (sample, prediction) in sorted(logged.items()):
+      gt, valid = sample["disparity"], sample["valid"]
+      writer.add_image(f"eval_{i}/disparity", visualize.colorize_disparity(prediction, 0, max_disp),
+                       step, dataformats="HWC")
+      writer.add_image(f"eval_{i}/ground_truth", visualize.colorize_disparity(
+          np.where(valid, gt, np.nan), 0, max_disp), step, dataformats="HWC")
+      writer.add_image(f"eval_{i}/error", visualize.colorize_error(prediction, gt, valid), step,
+                       dataformats="HWC")
+    writer.flush()
+  logging.info("Evaluation at step %d on %d %s/%s images: %s", step, summary["num_images"],
+               config.data.name, config.eval_split,
+               ", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad3", "d1")))
+  return summary
+
+
+def train_and_evaluate(config, workdir):
+  """Trains (or resumes training) as the config says, evaluating and checkpointing on the way.
+
+  Args:
+    config: ml_collections.ConfigDict with the fields of configs/default.py.
+    workdir: output folder; an existing checkpoint there is resumed from.
+
+  Returns:
+    the final TrainState.
+
+  Raises:
+    ValueError: a config field the training cannot run with (the message names it).
+    FloatingPointError: a non-finite loss or gradient (the last good checkpoint is kept).
+  """
+  check_config(config)
+  sharding.initialize_distributed(config.distributed)
+  mesh = sharding.make_mesh()
+  local_batch = sharding.local_batch_size(config.batch_size, mesh)
+  workdir = os.path.abspath(os.path.expanduser(workdir))
+  os.makedirs(workdir, exist_ok=True)
+  is_chief = jax.process_index() == 0
+
+  train_data = datasets.build(config.data, config.train_split)
+  evaluating = config.num_eval_images != 0
+  eval_data = datasets.build(config.data, config.eval_split) if evaluating else None
+  steps_per_epoch = max(1, len(train_data) // config.batch_size)
+  total_steps = num_train_steps(config, steps_per_epoch)
+  programs = make_programs(config, steps_per_epoch, mesh)
+  iterator = pipeline.make_train_iterator(
+      train_data, batch_size=local_batch, crop_size=tuple(config.crop_size), seed=config.seed,
+      augment=config.data.augment, num_workers=config.num_workers, max_disp=config.max_disp,
+      shard_options=(grain.sharding.ShardByJaxProcess(drop_remainder=True)
+                     if jax.process_count() > 1 else None))
+
+  rng = jax.random.key(config.seed)
+  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=config.keep_checkpoints)
+  metrics_path = os.path.join(workdir, "metrics.jsonl")
+  if ckpt.latest_step() is not None:
+    state, _, data_state = ckpt.restore(jax.eval_shape(programs.init, rng))
+    iterator.set_state(data_state)
+    logging.info("Resumed from %s at step %d", ckpt.directory, int(state.step))
+  else:
+    state = programs.init(rng)
+    if config.init_checkpoint:
+      state = _init_from_checkpoint(state, config.init_checkpoint, mesh)
+  start_step = int(state.step)
+  if is_chief:
+    for name in ("metrics.jsonl", "eval_metrics.jsonl"):
+      _truncate_jsonl(os.path.join(workdir, name), start_step)
+  writer = tensorboardX.SummaryWriter(os.path.join(workdir, "tensorboard")) if is_chief else None
+  logging.info("Training %s on %d devices, steps %d..%d (%d per epoch), global batch %d",
+               config.model.aggregation, mesh.size, start_step, total_steps, steps_per_epoch,
+               config.batch_size)
+
+  last_saved = ckpt.latest_step()
+  pending = []  # device metrics of the steps since the last log
+  with _StopRequest() as stop, tqdm.tqdm(total=total_steps, initial=start_step, unit="step",
+                                         disable=not (config.progress_bar and is_chief)) as bar:
+    tick = time.time()
+    step = start_step
+    try:
+      while step < total_steps and stop.signal is None:
+        batch = sharding.shard_batch(next(iterator), mesh)
+        state, metrics = programs.train_step(state, batch)
+        step += 1
+        bar.update(1)
+        pending.append(metrics)
+        is_last = step == total_steps
+        log_now = step % config.log_every_steps == 0 or is_last
+        eval_now = evaluating and (is_last or (config.eval_every_steps > 0 and
+                                               step % config.eval_every_steps == 0))
+        save_now = step % config.checkpoint_every_steps == 0 or is_last or stop.signal is not None
+        if not (log_now or eval_now or save_now):
+          continue
+        history = jax.device_get(pending)
+        finite = [bool(np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"])) for m in history]
+        if not all(finite):
+          raise FloatingPointError(
+              f"non-finite loss or gradient at step {step - len(history) + 1 + finite.index(False)};"
+              f" stopping without saving. The last good checkpoint in {ckpt.directory} (step "
+              f"{last_saved}) is kept; lower config.learning_rate or set config.grad_clip_norm")
+        if log_now:
+          record = {"step": step, **{k: float(np.mean([m[k] for m in history])) for k in history[0]}}
+          record["steps_per_sec"] = len(history) / (time.time() - tick)
+          if is_chief:
+            _append_jsonl(metrics_path, record)
+            for name, value in record.items():
+              if name != "step":
+                writer.add_scalar(f"train/{name}", value, step)
+          bar.set_postfix(loss=f"{record['loss']:.4f}", epe=f"{record['epe']:.3f}")
+          pending = []
+          tick = time.time()
+        if save_now:
+          ckpt.save(step, state, config, iterator.get_state())
+          last_saved = step
+        if eval_now:
+          _evaluate(config, state, eval_data, step, writer, workdir)
+          tick = time.time()
+    finally:
+      ckpt.close()
+      if writer is not None:
+        writer.close()
+  if stop.signal is not None:
+    logging.warning("Stopped by %s at step %d; checkpoint saved in %s",
+                    signal.Signals(stop.signal).name, step, ckpt.directory)
+  return state

@@ -1,0 +1,102 @@
+"""Tests of srh_jax/checkpoints.py: round trips, retention, exact data-iterator resumption."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import pytest
+
+from srh_jax import checkpoints
+from srh_jax import train_lib
+from srh_jax.data import pipeline
+from srh_jax.data import synthetic
+from srh_jax.data import transforms
+
+
+def _state(value):
+  params = {"conv": {"kernel": jnp.full((3, 3), value, jnp.float32)}}
+  tx = optax.adam(1e-3)
+  return train_lib.TrainState(step=jnp.asarray(int(value), jnp.int32), params=params,
+                              batch_stats={"bn": {"mean": jnp.arange(4.0) * value}},
+                              opt_state=tx.init(params))
+
+
+def _config():
+  return ml_collections.ConfigDict({"seed": 3, "crop_size": (32, 48)})
+
+
+def test_state_config_and_data_state_round_trip(tmp_path):
+  ckpt = checkpoints.Checkpointer(tmp_path / "checkpoints", keep=3)
+  state = _state(2.0)
+  ckpt.save(2, state, _config(), b"\x00grain\xff")
+  ckpt.wait()
+  abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding),
+                          _state(0.0))
+  restored, config, data_state = ckpt.restore(abstract)
+  ckpt.close()
+  assert jax.tree.structure(restored) == jax.tree.structure(state)
+  for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(state)):
+    np.testing.assert_array_equal(a, b)
+  assert config == {"seed": 3, "crop_size": [32, 48]}
+  assert data_state == b"\x00grain\xff"
+
+
+def test_keeps_only_the_last_n(tmp_path):
+  ckpt = checkpoints.Checkpointer(tmp_path, keep=2)
+  for step in (1, 2, 3):
+    ckpt.save(step, _state(float(step)), _config(), {"position": step})
+  ckpt.close()
+  assert sorted(int(n) for n in os.listdir(tmp_path) if n.isdigit()) == [2, 3]
+
+
+def test_keep_below_one_names_the_config_field(tmp_path):
+  with pytest.raises(ValueError, match="keep_checkpoints"):
+    checkpoints.Checkpointer(tmp_path, keep=0)
+
+
+@pytest.mark.parametrize("which", ["workdir", "checkpoints", "step"])
+def test_load_variables_accepts_workdir_checkpoints_or_step_folder(tmp_path, which):
+  ckpt = checkpoints.Checkpointer(tmp_path / "checkpoints", keep=3)
+  ckpt.save(1, _state(1.0), _config(), {})
+  ckpt.save(5, _state(5.0), _config(), {})
+  ckpt.close()
+  path = {"workdir": tmp_path, "checkpoints": tmp_path / "checkpoints",
+          "step": tmp_path / "checkpoints" / "1"}[which]
+  variables, step = checkpoints.load_variables(str(path))
+  value = 1.0 if which == "step" else 5.0
+  assert step == int(value)
+  np.testing.assert_array_equal(variables["params"]["conv"]["kernel"], np.full((3, 3), value))
+  np.testing.assert_array_equal(variables["batch_stats"]["bn"]["mean"], np.arange(4.0) * value)
+
+
+def test_load_variables_of_a_missing_path_is_a_clear_error(tmp_path):
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    checkpoints.load_variables(str(tmp_path / "nowhere"))
+
+
+def test_restored_iterator_yields_the_batch_the_original_would_have(tmp_path):
+  dataset = synthetic.SyntheticDataset(seed=0, length=5, height=48, width=64, max_disp=16)
+  make = lambda: pipeline.make_train_iterator(
+      dataset, batch_size=2, crop_size=(32, 48), seed=7, augment=transforms.default_augment_config(),
+      num_workers=0, max_disp=16)
+  original = make()
+  for _ in range(3):  # past the end of the first epoch (2 batches of 2 out of 5)
+    next(original)
+  ckpt = checkpoints.Checkpointer(tmp_path, keep=1)
+  ckpt.save(3, _state(0.0), _config(), original.get_state())
+  ckpt.close()
+  expected = next(original)
+
+  _, data_state = checkpoints.Checkpointer(tmp_path).restore(
+      jax.eval_shape(lambda: _state(0.0)))[1:]
+  resumed = make()
+  resumed.set_state(data_state)
+  batch = next(resumed)
+  assert batch.keys() == expected.keys()
+  for key in expected:
+    np.testing.assert_array_equal(batch[key], expected[key])
+  fresh = next(make())
+  assert not np.array_equal(fresh["left"], expected["left"])

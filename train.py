@@ -1,0 +1,31 @@
+"""Trains SRH-Net: a thin entry point around `srh_jax.train_lib.train_and_evaluate`.
+
+  python train.py --config=configs/synthetic.py --workdir=/tmp/srh_synthetic
+  python train.py --config=configs/sceneflow.py --workdir=runs/sceneflow \
+      --config.data.root=/data/SceneFlow
+
+Running again on the same workdir resumes from its latest checkpoint.
+"""
+
+from absl import app
+from absl import flags
+from absl import logging
+import jax
+from ml_collections import config_flags
+
+from srh_jax import train_lib
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "Folder for checkpoints and logs.", required=True)
+config_flags.DEFINE_config_file("config", "configs/synthetic.py", "Training configuration file.",
+                                lock_config=True)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  logging.info("JAX devices: %s", jax.devices())
+  train_lib.train_and_evaluate(flags.FLAGS.config, _WORKDIR.value)
+
+
+if __name__ == "__main__":
+  app.run(main)

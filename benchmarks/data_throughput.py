@@ -61,8 +61,13 @@ def _reader_row(height, width, count):
 
 
 def _pipeline_row(dataset, augment, workers):
-  it = pipeline.make_train_iterator(dataset, batch_size=_BATCH_SIZE.value, crop_size=(_HEIGHT.value, _WIDTH.value),
-                                    seed=0, augment=augment, num_workers=workers, max_disp=_MAX_DISP.value)
+  it = pipeline.make_train_iterator(dataset,
+                                    batch_size=_BATCH_SIZE.value,
+                                    crop_size=(_HEIGHT.value, _WIDTH.value),
+                                    seed=0,
+                                    augment=augment,
+                                    num_workers=workers,
+                                    max_disp=_MAX_DISP.value)
   for _ in range(max(2, workers)):
     next(it)
   wall, cpu = time.perf_counter(), time.process_time()
@@ -81,15 +86,21 @@ def main(argv):
   height, width = _HEIGHT.value, _WIDTH.value
   rows = []
   cv2.setNumThreads(1)
-  rate, cpu = _time_pairs(lambda i: synthetic.generate(0, i, height, width, _MAX_DISP.value), _PAIRS.value)
-  rows.append(("synthetic.generate, 1 core", rate, f"{cpu:.1f} CPU ms/pair"))
-  rate, cpu = _time_pairs(lambda i: synthetic.generate(0, i, height, width, _MAX_DISP.value, integer_disparity=True),
+  rate, cpu = _time_pairs(lambda i: synthetic.generate(0, i, height, width, _MAX_DISP.value),
                           _PAIRS.value)
+  rows.append(("synthetic.generate, 1 core", rate, f"{cpu:.1f} CPU ms/pair"))
+  rate, cpu = _time_pairs(
+      lambda i: synthetic.generate(0, i, height, width, _MAX_DISP.value, integer_disparity=True),
+      _PAIRS.value)
   rows.append(("synthetic.generate integer_disparity, 1 core", rate, f"{cpu:.1f} CPU ms/pair"))
   rate, cpu = _reader_row(height, width, _PAIRS.value)
   rows.append(("read PNG pair + PFM (StereoDataset[i]), 1 core", rate, f"{cpu:.1f} CPU ms/pair"))
 
-  dataset = synthetic.SyntheticDataset(seed=0, length=10_000, height=height, width=width, max_disp=_MAX_DISP.value)
+  dataset = synthetic.SyntheticDataset(seed=0,
+                                       length=10_000,
+                                       height=height,
+                                       width=width,
+                                       max_disp=_MAX_DISP.value)
   release = transforms.default_augment_config()
   strong = transforms.default_augment_config()
   strong.update(photometric=True, occlusion=True, scaling=True)
@@ -102,7 +113,7 @@ def main(argv):
       rows.append((f"pipeline on synthetic, {augment_name}, {workers} workers", rate, notes))
 
   print(f"\nData throughput at {height}x{width} (max_disp {_MAX_DISP.value}); load average "
-        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (wall rates fall when the machine is busy)\n")
+        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (wall rates fall on a busy machine)\n")
   print("| what | pairs/s | notes |")
   print("|---|---:|---|")
   for name, rate, notes in rows:

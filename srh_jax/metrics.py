@@ -16,7 +16,8 @@ convention); `records` keeps the per-image figures for a CSV.
 Example:
   acc = metrics.Accumulator()
   for sample, pred in ...:
-    acc.update(pred, sample["disparity"], sample["valid"], nocc=sample.get("nocc"), name=sample["name"])
+    acc.update(pred, sample["disparity"], sample["valid"], nocc=sample.get("nocc"),
+               name=sample["name"])
   print(acc.pooled()["d1"], acc.mean_over_images()["epe"])
 """
 
@@ -132,7 +133,8 @@ class Accumulator:
         self.update(pred[i], gt[i], valid[i], None if nocc is None else nocc[i], names[i])
       return
     if pred.ndim != 2:
-      raise ValueError(f"Accumulator.update: expected (H, W) or (B, H, W) arrays, got shape {pred.shape}")
+      raise ValueError(
+          f"Accumulator.update: expected (H, W) or (B, H, W) arrays, got shape {pred.shape}")
     record = {"name": str(len(self.records)) if name is None else name}
     for prefix, counts in _region_counts(pred, gt, valid, nocc, self.max_disp).items():
       record.update(_from_counts(counts, prefix))

@@ -43,11 +43,14 @@ def _config(name, root, **fields):
 def _sceneflow_tree(root):
   """FT3D TRAIN: 3 pairs, TEST: 2; Driving: 1; Monkaa: 2."""
   pairs = [
-      ("FlyingThings3D", "TRAIN/A/0000", "0006"), ("FlyingThings3D", "TRAIN/A/0000", "0007"),
-      ("FlyingThings3D", "TRAIN/B/0001", "0006"), ("FlyingThings3D", "TEST/A/0000", "0006"),
+      ("FlyingThings3D", "TRAIN/A/0000", "0006"),
+      ("FlyingThings3D", "TRAIN/A/0000", "0007"),
+      ("FlyingThings3D", "TRAIN/B/0001", "0006"),
+      ("FlyingThings3D", "TEST/A/0000", "0006"),
       ("FlyingThings3D", "TEST/C/0002", "0015"),
       ("Driving", "15mm_focallength/scene_forwards/fast", "0001"),
-      ("Monkaa", "a_rain_of_stones_x2", "0000"), ("Monkaa", "eating_x2", "0003"),
+      ("Monkaa", "a_rain_of_stones_x2", "0000"),
+      ("Monkaa", "eating_x2", "0003"),
   ]
   for i, (subset, folder, frame) in enumerate(pairs):
     for pass_name in ("cleanpass", "finalpass"):
@@ -61,7 +64,8 @@ def test_sceneflow_splits_counts_and_contents(tmp_path):
   train = datasets.build(_config("sceneflow", tmp_path), "train")
   assert len(train) == 3 + 1 + 2
   names = [e.name for e in train.entries]
-  assert names[0] == "FlyingThings3D/TRAIN/A/0000/0006" and "Driving/15mm_focallength/scene_forwards/fast/0001" in names
+  assert names[0] == "FlyingThings3D/TRAIN/A/0000/0006"
+  assert "Driving/15mm_focallength/scene_forwards/fast/0001" in names
   sample = train[names.index("Monkaa/eating_x2/0003")]
   assert sample["left"].shape == (H, W, 3) and sample["left"].dtype == np.uint8
   np.testing.assert_array_equal(sample["disparity"], 7.5)
@@ -77,23 +81,29 @@ def test_sceneflow_splits_counts_and_contents(tmp_path):
 def test_sceneflow_flattened_layout(tmp_path):
   _sceneflow_tree(tmp_path / "official")
   for subset in ("FlyingThings3D", "Driving", "Monkaa"):
-    os.rename(tmp_path / "official" / subset / "frames_cleanpass", tmp_path / f"{subset.lower()}_frames_cleanpass")
-    os.rename(tmp_path / "official" / subset / "disparity", tmp_path / f"{subset.lower()}_disparity")
+    os.rename(tmp_path / "official" / subset / "frames_cleanpass",
+              tmp_path / f"{subset.lower()}_frames_cleanpass")
+    os.rename(tmp_path / "official" / subset / "disparity",
+              tmp_path / f"{subset.lower()}_disparity")
   assert len(datasets.build(_config("sceneflow", tmp_path), "train")) == 6
 
 
 def test_sceneflow_errors_name_the_expected_path(tmp_path):
   _sceneflow_tree(tmp_path)
   os.remove(tmp_path / "Monkaa/frames_cleanpass/eating_x2/right/0003.png")
-  with pytest.raises(FileNotFoundError, match=r"eating_x2/left/0003.png has no counterpart: expected the file "
-                                              r".*Monkaa/frames_cleanpass/eating_x2/right/0003.png"):
+  with pytest.raises(FileNotFoundError,
+                     match=r"eating_x2/left/0003.png has no counterpart: expected the file "
+                     r".*Monkaa/frames_cleanpass/eating_x2/right/0003.png"):
     datasets.build(_config("sceneflow", tmp_path), "train")
   os.remove(tmp_path / "FlyingThings3D/disparity/TEST/A/0000/left/0006.pfm")
-  with pytest.raises(FileNotFoundError, match=r"expected the file .*disparity/TEST/A/0000/left/0006.pfm"):
+  with pytest.raises(FileNotFoundError,
+                     match=r"expected the file .*disparity/TEST/A/0000/left/0006.pfm"):
     datasets.build(_config("sceneflow", tmp_path), "test")
   empty = tmp_path / "empty"
   empty.mkdir()
-  with pytest.raises(FileNotFoundError, match=r"expected one of the directories .*empty/FlyingThings3D/frames_cleanpass"):
+  with pytest.raises(
+      FileNotFoundError,
+      match=r"expected one of the directories .*empty/FlyingThings3D/frames_cleanpass"):
     datasets.build(_config("sceneflow", empty), "train")
 
 
@@ -109,12 +119,14 @@ def test_flyingthings_subset_with_occlusion_masks(tmp_path):
       occlusion[:, :3] = 255
       os.makedirs(base / split / "disparity_occlusions" / "left", exist_ok=True)
       cv2.imwrite(str(base / split / "disparity_occlusions" / "left" / f"{name}.png"), occlusion)
-  train = datasets.build(_config("flyingthings_subset", tmp_path, sceneflow_pass="cleanpass"), "train")
+  train = datasets.build(_config("flyingthings_subset", tmp_path, sceneflow_pass="cleanpass"),
+                         "train")
   assert len(train) == 3
   sample = train[1]
   assert sample["name"] == "FlyingThings3D_subset/train/0000001"
   assert not sample["nocc"][:, :3].any() and sample["nocc"][:, 3:].all()
-  val = datasets.build(_config("flyingthings_subset", tmp_path, sceneflow_eval_pass="cleanpass"), "val")
+  val = datasets.build(_config("flyingthings_subset", tmp_path, sceneflow_eval_pass="cleanpass"),
+                       "val")
   assert len(val) == 2
   with pytest.raises(FileNotFoundError, match="image_final"):
     datasets.build(_config("flyingthings_subset", tmp_path), "val")  # final pass not written
@@ -142,13 +154,17 @@ def _kitti_tree(root, year):
 def test_kitti2015_splits(tmp_path):
   _kitti_tree(tmp_path, 2015)
   val = datasets.build(_config("kitti2015", tmp_path), "val")
-  expected_val = ["000001", "000006", "000026", "000038", "000043", "000049", "000067", "000081", "000089", "000109",
-                  "000122", "000129", "000132", "000141", "000152", "000159", "000171", "000179", "000184", "000187"]
+  expected_val = [
+      "000001", "000006", "000026", "000038", "000043", "000049", "000067", "000081", "000089",
+      "000109", "000122", "000129", "000132", "000141", "000152", "000159", "000171", "000179",
+      "000184", "000187"
+  ]
   assert [e.name for e in val.entries] == [f"kitti2015/{i}_10" for i in expected_val]
   train = datasets.build(_config("kitti2015", tmp_path), "train")
   assert len(train) == 180
   assert not {e.name for e in train.entries} & {e.name for e in val.entries}
-  assert len(datasets.build(_config("kitti2015", tmp_path, kitti_val_holdout=False), "train")) == 200
+  assert len(datasets.build(_config("kitti2015", tmp_path, kitti_val_holdout=False),
+                            "train")) == 200
   sample = val[0]
   assert sample["name"] == "kitti2015/000001_10"
   np.testing.assert_array_equal(sample["disparity"][1:], 2.0)
@@ -156,7 +172,8 @@ def test_kitti2015_splits(tmp_path):
   np.testing.assert_array_equal(sample["nocc"], sample["valid"])
   test = datasets.build(_config("kitti2015", tmp_path), "test")
   assert len(test) == 3 and not test[0]["valid"].any()
-  assert "disp_noc_0" in datasets.build(_config("kitti2015", tmp_path, kitti_gt="noc"), "val").entries[0].disparity
+  assert "disp_noc_0" in datasets.build(_config("kitti2015", tmp_path, kitti_gt="noc"),
+                                        "val").entries[0].disparity
   with pytest.raises(ValueError, match="data.kitti_gt = 'all'"):
     datasets.build(_config("kitti2015", tmp_path, kitti_gt="all"), "val")
 
@@ -167,16 +184,20 @@ def test_kitti2012_splits_and_missing_validation_image(tmp_path):
   assert [e.name[-9:-3] for e in val.entries] == [f"{i:06d}" for i in range(180, 194)]
   assert len(datasets.build(_config("kitti2012", tmp_path), "train")) == 180
   os.remove(tmp_path / "training" / "colored_0" / "000185_10.png")
-  with pytest.raises(FileNotFoundError, match=r"validation images missing: expected .*colored_0/000185_10.png"):
+  with pytest.raises(FileNotFoundError,
+                     match=r"validation images missing: expected .*colored_0/000185_10.png"):
     datasets.build(_config("kitti2012", tmp_path), "val")
   os.remove(tmp_path / "training" / "colored_1" / "000003_10.png")
-  with pytest.raises(FileNotFoundError, match=r"colored_0/000003_10.png has no counterpart: .*colored_1/000003_10.png"):
+  with pytest.raises(
+      FileNotFoundError,
+      match=r"colored_0/000003_10.png has no counterpart: .*colored_1/000003_10.png"):
     datasets.build(_config("kitti2012", tmp_path), "train")
 
 
 def _calib(path, ndisp):
-  path.write_text(f"cam0=[1000.5 0 6; 0 1000.5 4; 0 0 1]\ncam1=[1000.5 0 7; 0 1000.5 4; 0 0 1]\n"
-                  f"doffs=1.25\nbaseline=176.2\nwidth={W}\nheight={H}\nndisp={ndisp}\nvmin=1\nvmax=20\n")
+  path.write_text(
+      f"cam0=[1000.5 0 6; 0 1000.5 4; 0 0 1]\ncam1=[1000.5 0 7; 0 1000.5 4; 0 0 1]\n"
+      f"doffs=1.25\nbaseline=176.2\nwidth={W}\nheight={H}\nndisp={ndisp}\nvmin=1\nvmax=20\n")
 
 
 def _gt_scene(directory, gt_directory, grey=False):
@@ -240,12 +261,16 @@ def test_folder_dataset_with_and_without_disparity(tmp_path):
   assert [e.name for e in dataset.entries] == ["a", "b"] and not dataset[0]["valid"].any()
   os.makedirs(tmp_path / "disparity")
   np.save(tmp_path / "disparity" / "a.npy", np.full((H, W), 1.5, np.float32))
-  with pytest.raises(FileNotFoundError, match=r"left/b.png has no disparity: expected .*disparity/b\{.pfm,.png,.npy\}"):
+  with pytest.raises(
+      FileNotFoundError,
+      match=r"left/b.png has no disparity: expected .*disparity/b\{.pfm,.png,.npy\}"):
     datasets.build(_config("folder", tmp_path), "test")
   np.save(tmp_path / "disparity" / "b.npy", np.full((H, W), 2.5, np.float32))
-  np.testing.assert_array_equal(datasets.build(_config("folder", tmp_path), "test")[1]["disparity"], 2.5)
+  np.testing.assert_array_equal(
+      datasets.build(_config("folder", tmp_path), "test")[1]["disparity"], 2.5)
   os.remove(tmp_path / "right" / "a.jpg")
-  with pytest.raises(FileNotFoundError, match=r"left/a.png has no counterpart: expected .*right/a\{.png,.jpg,.jpeg\}"):
+  with pytest.raises(FileNotFoundError,
+                     match=r"left/a.png has no counterpart: expected .*right/a\{.png,.jpg,.jpeg\}"):
     datasets.build(_config("folder", tmp_path), "test")
 
 
@@ -253,13 +278,19 @@ def test_mismatched_sizes_are_reported(tmp_path):
   _image(tmp_path / "left" / "a.png", 1)
   os.makedirs(tmp_path / "right")
   cv2.imwrite(str(tmp_path / "right" / "a.png"), np.zeros((H + 1, W, 3), np.uint8))
-  with pytest.raises(io.FormatError, match=r"left/a.png is \(8, 12\) but .*right/a.png is \(9, 12\)"):
+  with pytest.raises(io.FormatError,
+                     match=r"left/a.png is \(8, 12\) but .*right/a.png is \(9, 12\)"):
     datasets.build(_config("folder", tmp_path), "train")[0]
 
 
 def test_synthetic_build_and_split_seeds():
-  config = _config("synthetic", "", synthetic_length=5, synthetic_val_length=2, synthetic_height=32,
-                   synthetic_width=48, synthetic_max_disp=16)
+  config = _config("synthetic",
+                   "",
+                   synthetic_length=5,
+                   synthetic_val_length=2,
+                   synthetic_height=32,
+                   synthetic_width=48,
+                   synthetic_max_disp=16)
   train, val = datasets.build(config, "train"), datasets.build(config, "val")
   assert len(train) == 5 and len(val) == 2
   assert train[0]["left"].shape == (32, 48, 3)
@@ -281,6 +312,8 @@ def test_config_errors(tmp_path):
 
 def test_default_config_fields():
   config = datasets.default_data_config()
-  for field in ("name", "root", "sceneflow_pass", "kitti_gt", "middlebury_resolution", "synthetic_height", "augment"):
+  for field in ("name", "root", "sceneflow_pass", "kitti_gt", "middlebury_resolution",
+                "synthetic_height", "augment"):
     assert field in config
-  assert not config.augment.photometric and not config.augment.scaling and not config.augment.occlusion
+  for switch in ("photometric", "scaling", "occlusion"):
+    assert not config.augment[switch]  # the release's random crop only

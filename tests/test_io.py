@@ -57,7 +57,8 @@ def test_pfm_errors_name_the_file(tmp_path):
     io.read_pfm(missing)
   truncated = tmp_path / "truncated.pfm"
   truncated.write_bytes(_pfm_bytes(DATA)[:-5])
-  with pytest.raises(io.FormatError, match=r"truncated\.pfm: truncated PFM.*needs 36 bytes, the file has 31"):
+  with pytest.raises(io.FormatError,
+                     match=r"truncated\.pfm: truncated PFM.*needs 36 bytes, the file has 31"):
     io.read_pfm(truncated)
   png = tmp_path / "png.pfm"
   cv2.imwrite(str(tmp_path / "x.png"), np.zeros((4, 4), np.uint8))
@@ -90,7 +91,8 @@ def test_kitti_errors(tmp_path):
     io.write_kitti_disparity(tmp_path / "x.png", np.full((2, 2), 300.0), np.ones((2, 2), bool))
   eight_bit = tmp_path / "eight.png"
   cv2.imwrite(str(eight_bit), np.full((4, 4), 7, np.uint8))
-  with pytest.raises(io.FormatError, match="eight.png: a KITTI disparity map is a 1-channel 16-bit PNG"):
+  with pytest.raises(io.FormatError,
+                     match="eight.png: a KITTI disparity map is a 1-channel 16-bit PNG"):
     io.read_kitti_disparity(eight_bit)
   cut = tmp_path / "cut.png"
   cv2.imwrite(str(tmp_path / "full.png"), np.arange(64 * 64, dtype=np.uint16).reshape(64, 64))
@@ -159,10 +161,9 @@ def test_read_image_errors(tmp_path):
 
 def test_read_calib(tmp_path):
   path = tmp_path / "calib.txt"
-  path.write_text(
-      "cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]\n"
-      "cam1=[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]\n"
-      "doffs=131.111\nbaseline=193.001\nwidth=2964\nheight=1988\nndisp=280\n")
+  path.write_text("cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]\n"
+                  "cam1=[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]\n"
+                  "doffs=131.111\nbaseline=193.001\nwidth=2964\nheight=1988\nndisp=280\n")
   calib = io.read_calib(path)
   assert calib["focal_length"] == 3997.684
   assert calib["baseline"] == 193.001
@@ -170,5 +171,6 @@ def test_read_calib(tmp_path):
   assert calib["ndisp"] == 280
   assert calib["width"] == "2964"
   (tmp_path / "broken.txt").write_text("doffs=1\n")
-  with pytest.raises(io.FormatError, match=r"broken.txt: missing calibration entries \['cam0', 'baseline'\]"):
+  with pytest.raises(io.FormatError,
+                     match=r"broken.txt: missing calibration entries \['cam0', 'baseline'\]"):
     io.read_calib(tmp_path / "broken.txt")

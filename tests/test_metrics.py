@@ -15,9 +15,17 @@ NOCC = np.array([[True, True, False, True, True, True]])
 def test_compute_all_and_noc():
   out = metrics.compute(PRED, GT, VALID, nocc=NOCC)
   expected = {
-      "epe": 49 / 5, "bad1": 80.0, "bad2": 60.0, "bad3": 60.0, "d1": 40.0,
+      "epe": 49 / 5,
+      "bad1": 80.0,
+      "bad2": 60.0,
+      "bad3": 60.0,
+      "d1": 40.0,
       # Non-occluded: errors 0, 1.5, 40, 4.
-      "noc/epe": 45.5 / 4, "noc/bad1": 75.0, "noc/bad2": 50.0, "noc/bad3": 50.0, "noc/d1": 25.0,
+      "noc/epe": 45.5 / 4,
+      "noc/bad1": 75.0,
+      "noc/bad2": 50.0,
+      "noc/bad3": 50.0,
+      "noc/d1": 25.0,
   }
   assert out.keys() == expected.keys()
   for key, value in expected.items():
@@ -43,7 +51,11 @@ def test_compute_empty_mask_and_shape_errors():
 def test_accumulator_pooled_vs_mean_over_images():
   acc = metrics.Accumulator()
   acc.update(PRED, GT, VALID, nocc=NOCC, name="a")
-  acc.update(np.array([[5.0]]), np.array([[5.0]]), np.array([[True]]), nocc=np.array([[True]]), name="b")
+  acc.update(np.array([[5.0]]),
+             np.array([[5.0]]),
+             np.array([[True]]),
+             nocc=np.array([[True]]),
+             name="b")
   pooled, mean = acc.pooled(), acc.mean_over_images()
   # Pooled: six valid pixels with errors 0, 1.5, 3.5, 40, 4, 0.
   assert pooled["epe"] == pytest.approx(49 / 6)

@@ -44,8 +44,13 @@ def _assert_batches_equal(a, b):
 
 def test_batch_shapes_dtypes_and_standardisation():
   dataset = synthetic.SyntheticDataset(seed=0, length=4, height=32, width=48, max_disp=16)
-  it = pipeline.make_train_iterator(dataset, batch_size=2, crop_size=(24, 32), seed=1,
-                                    augment=transforms.default_augment_config(), num_workers=0, max_disp=8)
+  it = pipeline.make_train_iterator(dataset,
+                                    batch_size=2,
+                                    crop_size=(24, 32),
+                                    seed=1,
+                                    augment=transforms.default_augment_config(),
+                                    num_workers=0,
+                                    max_disp=8)
   batch = next(it)
   assert set(batch) == {"left", "right", "disparity", "valid"}
   assert batch["left"].shape == batch["right"].shape == (2, 24, 32, 3)
@@ -59,8 +64,13 @@ def test_batch_shapes_dtypes_and_standardisation():
 
 
 def test_every_epoch_is_a_new_permutation():
-  it = pipeline.make_train_iterator(_IndexedDataset(6), batch_size=2, crop_size=(16, 16), seed=3,
-                                    augment=transforms.default_augment_config(), num_workers=0, max_disp=100)
+  it = pipeline.make_train_iterator(_IndexedDataset(6),
+                                    batch_size=2,
+                                    crop_size=(16, 16),
+                                    seed=3,
+                                    augment=transforms.default_augment_config(),
+                                    num_workers=0,
+                                    max_disp=100)
   order = [int(i) for _ in range(6) for i in next(it)["disparity"][:, 0, 0]]
   assert sorted(order[:6]) == sorted(order[6:]) == list(range(6))
   assert order[:6] != order[6:]
@@ -69,7 +79,11 @@ def test_every_epoch_is_a_new_permutation():
 @pytest.mark.parametrize("num_workers", [0, 1])
 def test_restoring_the_state_gives_the_same_next_batches(num_workers):
   dataset = synthetic.SyntheticDataset(seed=0, length=5, height=32, width=48, max_disp=16)
-  kwargs = dict(batch_size=2, crop_size=(24, 32), seed=7, augment=_all_augmentations(), num_workers=num_workers,
+  kwargs = dict(batch_size=2,
+                crop_size=(24, 32),
+                seed=7,
+                augment=_all_augmentations(),
+                num_workers=num_workers,
                 max_disp=16)
   it = pipeline.make_train_iterator(dataset, **kwargs)
   for _ in range(3):  # past the first epoch boundary (5 samples)
@@ -82,12 +96,17 @@ def test_restoring_the_state_gives_the_same_next_batches(num_workers):
     _assert_batches_equal(next(resumed), want)
   if num_workers == 0:
     # A fresh iterator starts elsewhere, so the check above is not vacuous.
-    assert not np.array_equal(next(pipeline.make_train_iterator(dataset, **kwargs))["left"], expected[0]["left"])
+    assert not np.array_equal(
+        next(pipeline.make_train_iterator(dataset, **kwargs))["left"], expected[0]["left"])
 
 
 def test_augmentation_is_a_function_of_the_seed():
   dataset = synthetic.SyntheticDataset(seed=0, length=3, height=32, width=48, max_disp=16)
-  kwargs = dict(batch_size=3, crop_size=(24, 32), augment=_all_augmentations(), num_workers=0, max_disp=16)
+  kwargs = dict(batch_size=3,
+                crop_size=(24, 32),
+                augment=_all_augmentations(),
+                num_workers=0,
+                max_disp=16)
   a = next(pipeline.make_train_iterator(dataset, seed=5, **kwargs))
   b = next(pipeline.make_train_iterator(dataset, seed=5, **kwargs))
   c = next(pipeline.make_train_iterator(dataset, seed=6, **kwargs))
@@ -97,7 +116,10 @@ def test_augmentation_is_a_function_of_the_seed():
 
 def test_empty_dataset_is_an_error():
   with pytest.raises(ValueError, match="dataset is empty"):
-    pipeline.make_train_iterator([], batch_size=1, crop_size=(8, 8), seed=0,
+    pipeline.make_train_iterator([],
+                                 batch_size=1,
+                                 crop_size=(8, 8),
+                                 seed=0,
                                  augment=transforms.default_augment_config())
 
 
@@ -113,8 +135,13 @@ def test_files_on_disk_through_the_pipeline(tmp_path):
     np.save(tmp_path / "disparity" / f"{i}.npy", disparity)
   config = datasets.default_data_config()
   config.name, config.root = "folder", str(tmp_path)
-  it = pipeline.make_train_iterator(datasets.build(config, "train"), batch_size=3, crop_size=(16, 24), seed=0,
-                                    augment=config.augment, num_workers=0, max_disp=192)
+  it = pipeline.make_train_iterator(datasets.build(config, "train"),
+                                    batch_size=3,
+                                    crop_size=(16, 24),
+                                    seed=0,
+                                    augment=config.augment,
+                                    num_workers=0,
+                                    max_disp=192)
   batch = next(it)
   assert batch["left"].shape == (3, 16, 24, 3)
   # 12x20 images padded to the 16x24 crop: only the 11x20 pixels with ground truth are valid.

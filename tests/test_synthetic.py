@@ -12,7 +12,11 @@ def _warp_right_to_left(right, disparity):
   height, width = disparity.shape
   map_x = np.arange(width, dtype=np.float32)[None, :] - disparity
   map_y = np.repeat(np.arange(height, dtype=np.float32)[:, None], width, axis=1)
-  return cv2.remap(right.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+  return cv2.remap(right.astype(np.float32),
+                   map_x,
+                   map_y,
+                   cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REPLICATE)
 
 
 def test_deterministic_per_seed_and_index():
@@ -58,7 +62,8 @@ def test_slanted_planes_warp_close_to_left_view():
   # Keep pixels whose 3x3 neighbourhood is non-occluded: bilinear sampling mixes neighbours.
   inner = cv2.erode(sample["nocc"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
   error = np.abs(_warp_right_to_left(sample["right"], sample["disparity"]) - left)[inner]
-  no_shift = np.abs(_warp_right_to_left(sample["right"], np.zeros_like(sample["disparity"])) - left)[inner]
+  no_shift = np.abs(
+      _warp_right_to_left(sample["right"], np.zeros_like(sample["disparity"])) - left)[inner]
   assert inner.mean() > 0.3
   assert np.median(error) < 2.0
   assert np.median(error) * 5 < np.median(no_shift)

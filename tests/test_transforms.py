@@ -22,8 +22,10 @@ def _coded_sample(height=32, width=48):
 
 def _pair(seed=0, height=24, width=32):
   rng = np.random.default_rng(seed)
-  return rng.integers(0, 256, (height, width, 3), dtype=np.uint8), rng.integers(0, 256, (height, width, 3),
-                                                                                 dtype=np.uint8)
+  return rng.integers(0, 256, (height, width, 3), dtype=np.uint8), rng.integers(0,
+                                                                                256,
+                                                                                (height, width, 3),
+                                                                                dtype=np.uint8)
 
 
 def test_standardize_zero_mean_unit_std_per_channel():
@@ -43,8 +45,10 @@ def test_random_crop_same_window_everywhere():
     assert out[key].shape[:2] == (16, 20)
     np.testing.assert_array_equal(out[key], sample[key][window])
   assert out["name"] == "coded"
-  positions = {tuple(transforms.random_crop(sample, (16, 20), np.random.default_rng(s))["left"][0, 0, :2])
-               for s in range(20)}
+  positions = {
+      tuple(transforms.random_crop(sample, (16, 20), np.random.default_rng(s))["left"][0, 0, :2])
+      for s in range(20)
+  }
   assert len(positions) > 5
 
 
@@ -77,7 +81,8 @@ def test_random_scale_keeps_sparse_ground_truth_sparse():
   assert abs(out["valid"].mean() - 0.3) < 0.08
   # Nearest-neighbour resizing only ever copies existing disparities, scaled by the width ratio.
   ratio = out["left"].shape[1] / 64
-  assert set(np.unique(out["disparity"] / ratio).round(3)) <= set(np.unique(sample["disparity"]).round(3))
+  assert set(np.unique(out["disparity"] / ratio).round(3)) <= set(
+      np.unique(sample["disparity"]).round(3))
 
 
 def test_symmetric_jitter_keeps_views_consistent_and_asymmetric_does_not():
@@ -121,8 +126,9 @@ def test_occlude_right_paints_mean_colour_rectangle():
   changed = np.any(out != right, axis=-1)
   ys, xs = np.nonzero(changed)
   assert changed.mean() > 0
-  np.testing.assert_array_equal(out[changed], np.rint(right.reshape(-1, 3).mean(0)).astype(np.uint8)[None].repeat(
-      changed.sum(), 0))
+  np.testing.assert_array_equal(
+      out[changed],
+      np.rint(right.reshape(-1, 3).mean(0)).astype(np.uint8)[None].repeat(changed.sum(), 0))
   assert ys.max() - ys.min() < 64 and xs.max() - xs.min() < 96
 
 

@@ -64,12 +64,12 @@ from srh_jax.data import io
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
 
-NAMES = ("synthetic", "sceneflow", "flyingthings_subset", "kitti2015", "kitti2012", "middlebury", "eth3d",
-         "folder")
+NAMES = ("synthetic", "sceneflow", "flyingthings_subset", "kitti2015", "kitti2012", "middlebury",
+         "eth3d", "folder")
 SPLITS = ("train", "val", "test")
 
-KITTI2015_VAL = tuple(f"{i:06d}" for i in (1, 6, 26, 38, 43, 49, 67, 81, 89, 109, 122, 129, 132, 141, 152, 159, 171,
-                                           179, 184, 187))
+KITTI2015_VAL = tuple(f"{i:06d}" for i in (1, 6, 26, 38, 43, 49, 67, 81, 89, 109, 122, 129, 132,
+                                           141, 152, 159, 171, 179, 184, 187))
 KITTI2012_VAL = tuple(f"{i:06d}" for i in range(180, 194))
 _KITTI = {
     # name: (left, right, disparity occ, disparity noc, number of training pairs, validation ids)
@@ -142,8 +142,15 @@ def load_entry(entry):
   else:
     disparity, valid = io.read_disparity(entry.disparity)
     if disparity.shape != shape:
-      raise io.FormatError(f"{entry.disparity} is {disparity.shape} but the image {entry.left} is {shape}")
-  sample = {"left": left, "right": right, "disparity": disparity, "valid": valid, "name": entry.name}
+      raise io.FormatError(
+          f"{entry.disparity} is {disparity.shape} but the image {entry.left} is {shape}")
+  sample = {
+      "left": left,
+      "right": right,
+      "disparity": disparity,
+      "valid": valid,
+      "name": entry.name
+  }
   if entry.nocc is not None:
     if entry.nocc_kind == "kitti_noc":
       _, nocc = io.read_kitti_disparity(entry.nocc)
@@ -212,15 +219,21 @@ def _files(directory, extensions):
 def _sceneflow_entries(root, subset, split_folder, pass_name):
   """Entries of one Scene Flow sub-dataset; split_folder is "TRAIN"/"TEST" or None."""
   lower = subset.lower()
-  frames = _first_dir([os.path.join(root, subset, f"frames_{pass_name}"),
-                       os.path.join(root, f"{lower}_frames_{pass_name}", f"frames_{pass_name}"),
-                       os.path.join(root, f"{lower}_frames_{pass_name}")], f"Scene Flow {subset} {pass_name} images")
-  disparity = _first_dir([os.path.join(root, subset, "disparity"),
-                          os.path.join(root, f"{lower}_disparity", "disparity"),
-                          os.path.join(root, f"{lower}_disparity")], f"Scene Flow {subset} disparities")
+  frames = _first_dir([
+      os.path.join(root, subset, f"frames_{pass_name}"),
+      os.path.join(root, f"{lower}_frames_{pass_name}", f"frames_{pass_name}"),
+      os.path.join(root, f"{lower}_frames_{pass_name}")
+  ], f"Scene Flow {subset} {pass_name} images")
+  disparity = _first_dir([
+      os.path.join(root, subset, "disparity"),
+      os.path.join(root, f"{lower}_disparity", "disparity"),
+      os.path.join(root, f"{lower}_disparity")
+  ], f"Scene Flow {subset} disparities")
   if split_folder is not None:
-    frames = _require_dir(os.path.join(frames, split_folder), f"FlyingThings3D {split_folder} images")
-    disparity = _require_dir(os.path.join(disparity, split_folder), f"FlyingThings3D {split_folder} disparities")
+    frames = _require_dir(os.path.join(frames, split_folder),
+                          f"FlyingThings3D {split_folder} images")
+    disparity = _require_dir(os.path.join(disparity, split_folder),
+                             f"FlyingThings3D {split_folder} disparities")
   entries = []
   for directory, subdirs, files in os.walk(frames):
     subdirs.sort()
@@ -230,12 +243,16 @@ def _sceneflow_entries(root, subset, split_folder, pass_name):
     for name in sorted(f for f in files if f.lower().endswith(".png")):
       left = os.path.join(directory, name)
       stem = os.path.splitext(name)[0]
-      parts = [subset, split_folder] + (relative_dir.split(os.sep) if relative_dir != "." else []) + [stem]
-      entries.append(Entry(
-          name="/".join(p for p in parts if p),
-          left=left,
-          right=_require_file(os.path.join(os.path.dirname(directory), "right", name), f"Left image {left}"),
-          disparity=_require_file(os.path.join(disparity, relative_dir, "left", stem + ".pfm"), f"Left image {left}")))
+      folders = relative_dir.split(os.sep) if relative_dir != "." else []
+      parts = [subset, split_folder, *folders, stem]
+      entries.append(
+          Entry(name="/".join(p for p in parts if p),
+                left=left,
+                right=_require_file(os.path.join(os.path.dirname(directory), "right", name),
+                                    f"Left image {left}"),
+                disparity=_require_file(
+                    os.path.join(disparity, relative_dir, "left", stem + ".pfm"),
+                    f"Left image {left}")))
   if not entries:
     raise FileNotFoundError(f"Scene Flow {subset}: no left/*.png images under {frames}")
   return sorted(entries, key=lambda e: e.name)
@@ -249,7 +266,8 @@ def _evenly_spaced(entries, count):
 
 def _sceneflow(config, split):
   pass_name = config.sceneflow_pass if split == "train" else config.sceneflow_eval_pass
-  _check_choice(pass_name, _SCENEFLOW_PASSES, "data.sceneflow_pass" if split == "train" else "data.sceneflow_eval_pass")
+  _check_choice(pass_name, _SCENEFLOW_PASSES,
+                "data.sceneflow_pass" if split == "train" else "data.sceneflow_eval_pass")
   if split == "train":
     entries = (_sceneflow_entries(config.root, "FlyingThings3D", "TRAIN", pass_name) +
                _sceneflow_entries(config.root, "Driving", None, pass_name) +
@@ -263,23 +281,28 @@ def _sceneflow(config, split):
 
 def _flyingthings_subset(config, split):
   pass_name = config.sceneflow_pass if split == "train" else config.sceneflow_eval_pass
-  _check_choice(pass_name, _SCENEFLOW_PASSES, "data.sceneflow_pass" if split == "train" else "data.sceneflow_eval_pass")
-  base = _first_dir([os.path.join(config.root, "FlyingThings3D_subset"), config.root], "FlyingThings3D_subset")
-  folder = _require_dir(os.path.join(base, "train" if split == "train" else "val"), "FlyingThings3D_subset split")
-  images = _require_dir(os.path.join(folder, "image_" + pass_name[:-4]), "FlyingThings3D_subset images")
+  _check_choice(pass_name, _SCENEFLOW_PASSES,
+                "data.sceneflow_pass" if split == "train" else "data.sceneflow_eval_pass")
+  base = _first_dir([os.path.join(config.root, "FlyingThings3D_subset"), config.root],
+                    "FlyingThings3D_subset")
+  folder = _require_dir(os.path.join(base, "train" if split == "train" else "val"),
+                        "FlyingThings3D_subset split")
+  images = _require_dir(os.path.join(folder, "image_" + pass_name[:-4]),
+                        "FlyingThings3D_subset images")
   left_dir = _require_dir(os.path.join(images, "left"), "FlyingThings3D_subset left images")
   occlusions = os.path.join(folder, "disparity_occlusions", "left")
   entries = []
   for name in _files(left_dir, (".png",)):
     stem, left = os.path.splitext(name)[0], os.path.join(left_dir, name)
     occlusion = os.path.join(occlusions, name)
-    entries.append(Entry(
-        name=f"FlyingThings3D_subset/{os.path.basename(folder)}/{stem}",
-        left=left,
-        right=_require_file(os.path.join(images, "right", name), f"Left image {left}"),
-        disparity=_require_file(os.path.join(folder, "disparity", "left", stem + ".pfm"), f"Left image {left}"),
-        nocc=occlusion if os.path.isfile(occlusion) else None,
-        nocc_kind="occlusion_map"))
+    entries.append(
+        Entry(name=f"FlyingThings3D_subset/{os.path.basename(folder)}/{stem}",
+              left=left,
+              right=_require_file(os.path.join(images, "right", name), f"Left image {left}"),
+              disparity=_require_file(os.path.join(folder, "disparity", "left", stem + ".pfm"),
+                                      f"Left image {left}"),
+              nocc=occlusion if os.path.isfile(occlusion) else None,
+              nocc_kind="occlusion_map"))
   return entries, f"FlyingThings3D_subset {split} ({pass_name})"
 
 
@@ -287,16 +310,18 @@ def _kitti(config, split):
   left_name, right_name, occ_name, noc_name, count, val_ids = _KITTI[config.name]
   _check_choice(config.kitti_gt, ("occ", "noc"), "data.kitti_gt")
   year = config.name[-4:]
-  folder = _require_dir(os.path.join(config.root, "testing" if split == "test" else "training"), f"KITTI {year}")
+  folder = _require_dir(os.path.join(config.root, "testing" if split == "test" else "training"),
+                        f"KITTI {year}")
   left_dir = _require_dir(os.path.join(folder, left_name), f"KITTI {year} left images")
   ids = [f[:6] for f in _files(left_dir, (".png",)) if re.fullmatch(r"\d{6}_10\.png", f)]
   if split != "test" and len(ids) != count:
-    logging.warning("KITTI %s: %d training pairs in %s, the benchmark has %d", year, len(ids), left_dir, count)
+    logging.warning("KITTI %s: %d training pairs in %s, the benchmark has %d", year, len(ids),
+                    left_dir, count)
   if split == "val":
     missing = sorted(set(val_ids) - set(ids))
     if missing:
-      raise FileNotFoundError(f"KITTI {year} validation images missing: expected "
-                              + ", ".join(os.path.join(left_dir, f"{i}_10.png") for i in missing))
+      raise FileNotFoundError(f"KITTI {year} validation images missing: expected " +
+                              ", ".join(os.path.join(left_dir, f"{i}_10.png") for i in missing))
     ids = list(val_ids)
   elif split == "train" and config.kitti_val_holdout:
     ids = [i for i in ids if i not in val_ids]
@@ -304,20 +329,24 @@ def _kitti(config, split):
   for i in ids:
     left = os.path.join(left_dir, f"{i}_10.png")
     has_gt = split != "test"
-    entries.append(Entry(
-        name=f"kitti{year}/{i}_10",
-        left=left,
-        right=_require_file(os.path.join(folder, right_name, f"{i}_10.png"), f"Left image {left}"),
-        disparity=_require_file(os.path.join(folder, occ_name if config.kitti_gt == "occ" else noc_name,
-                                             f"{i}_10.png"), f"Left image {left}") if has_gt else None,
-        nocc=_require_file(os.path.join(folder, noc_name, f"{i}_10.png"), f"Left image {left}") if has_gt else None,
-        nocc_kind="kitti_noc"))
+    entries.append(
+        Entry(name=f"kitti{year}/{i}_10",
+              left=left,
+              right=_require_file(os.path.join(folder, right_name, f"{i}_10.png"),
+                                  f"Left image {left}"),
+              disparity=_require_file(
+                  os.path.join(folder, occ_name if config.kitti_gt == "occ" else noc_name,
+                               f"{i}_10.png"), f"Left image {left}") if has_gt else None,
+              nocc=_require_file(os.path.join(folder, noc_name, f"{i}_10.png"),
+                                 f"Left image {left}") if has_gt else None,
+              nocc_kind="kitti_noc"))
   return entries, f"KITTI {year} {split} ({config.kitti_gt} ground truth)"
 
 
 def _scene_dirs(folder, required_file):
   """Sorted subdirectories of folder that hold required_file."""
-  return sorted(d for d in os.listdir(folder) if os.path.isfile(os.path.join(folder, d, required_file)))
+  return sorted(
+      d for d in os.listdir(folder) if os.path.isfile(os.path.join(folder, d, required_file)))
 
 
 def _middlebury(config, split):
@@ -325,14 +354,16 @@ def _middlebury(config, split):
   _check_choice(resolution, _MIDDLEBURY_RESOLUTIONS, "data.middlebury_resolution")
   if resolution == "full":
     if split == "test":
-      raise ValueError("data.middlebury_resolution='full' has no test split; use Q, H or F for MiddEval3 test")
+      raise ValueError(
+          "data.middlebury_resolution='full' has no test split; use Q, H or F for MiddEval3 test")
     folder = config.root
     scenes = [s for s in _scene_dirs(folder, "im0.png") if s.endswith("-perfect")]
     gt_name, mask_name = "disp0.pfm", None
   else:
     part = ("test" if split == "test" else "training") + resolution
-    folder = _first_dir([os.path.join(config.root, part), os.path.join(config.root, "MiddEval3", part)],
-                        f"Middlebury {part}")
+    folder = _first_dir(
+        [os.path.join(config.root, part),
+         os.path.join(config.root, "MiddEval3", part)], f"Middlebury {part}")
     scenes = _scene_dirs(folder, "im0.png")
     gt_name, mask_name = "disp0GT.pfm", "mask0nocc.png"
   entries = []
@@ -340,35 +371,41 @@ def _middlebury(config, split):
     directory = os.path.join(folder, scene)
     left = os.path.join(directory, "im0.png")
     has_gt = split != "test"
-    entries.append(Entry(
-        name=f"middlebury{resolution}/{scene}",
-        left=left,
-        right=_require_file(os.path.join(directory, "im1.png"), f"Left image {left}"),
-        disparity=_require_file(os.path.join(directory, gt_name), f"Left image {left}") if has_gt else None,
-        nocc=_require_file(os.path.join(directory, mask_name), f"Left image {left}") if has_gt and mask_name else None,
-        nocc_kind="mask0nocc",
-        calib=_require_file(os.path.join(directory, "calib.txt"), f"Left image {left}")))
+    entries.append(
+        Entry(name=f"middlebury{resolution}/{scene}",
+              left=left,
+              right=_require_file(os.path.join(directory, "im1.png"), f"Left image {left}"),
+              disparity=_require_file(os.path.join(directory, gt_name), f"Left image {left}")
+              if has_gt else None,
+              nocc=_require_file(os.path.join(directory, mask_name), f"Left image {left}")
+              if has_gt and mask_name else None,
+              nocc_kind="mask0nocc",
+              calib=_require_file(os.path.join(directory, "calib.txt"), f"Left image {left}")))
   if not entries:
     raise FileNotFoundError(f"Middlebury: no <scene>/im0.png under {folder}")
   return entries, f"Middlebury {resolution} {split}"
 
 
 def _eth3d(config, split):
-  folder = _require_dir(os.path.join(config.root, "two_view_test" if split == "test" else "two_view_training"),
-                        "ETH3D two-view")
+  folder = _require_dir(
+      os.path.join(config.root, "two_view_test" if split == "test" else "two_view_training"),
+      "ETH3D two-view")
   has_gt = split != "test"
-  gt_folder = _require_dir(os.path.join(config.root, "two_view_training_gt"), "ETH3D ground truth") if has_gt else None
+  gt_folder = _require_dir(os.path.join(config.root, "two_view_training_gt"),
+                           "ETH3D ground truth") if has_gt else None
   entries = []
   for scene in _scene_dirs(folder, "im0.png"):
     left = os.path.join(folder, scene, "im0.png")
-    entries.append(Entry(
-        name=f"eth3d/{scene}",
-        left=left,
-        right=_require_file(os.path.join(folder, scene, "im1.png"), f"Left image {left}"),
-        disparity=_require_file(os.path.join(gt_folder, scene, "disp0GT.pfm"), f"Left image {left}") if has_gt else None,
-        nocc=_require_file(os.path.join(gt_folder, scene, "mask0nocc.png"), f"Left image {left}") if has_gt else None,
-        nocc_kind="mask0nocc",
-        calib=_require_file(os.path.join(folder, scene, "calib.txt"), f"Left image {left}")))
+    entries.append(
+        Entry(name=f"eth3d/{scene}",
+              left=left,
+              right=_require_file(os.path.join(folder, scene, "im1.png"), f"Left image {left}"),
+              disparity=_require_file(os.path.join(gt_folder, scene, "disp0GT.pfm"),
+                                      f"Left image {left}") if has_gt else None,
+              nocc=_require_file(os.path.join(gt_folder, scene, "mask0nocc.png"),
+                                 f"Left image {left}") if has_gt else None,
+              nocc_kind="mask0nocc",
+              calib=_require_file(os.path.join(folder, scene, "calib.txt"), f"Left image {left}")))
   if not entries:
     raise FileNotFoundError(f"ETH3D: no <scene>/im0.png under {folder}")
   return entries, f"ETH3D {split}"
@@ -383,7 +420,8 @@ def _with_any_extension(directory, stem, extensions):
 
 
 def _folder(config, split):
-  base = os.path.join(config.root, split) if os.path.isdir(os.path.join(config.root, split, "left")) else config.root
+  base = os.path.join(config.root, split) if os.path.isdir(os.path.join(config.root, split,
+                                                                        "left")) else config.root
   left_dir = _require_dir(os.path.join(base, "left"), "Folder dataset left images")
   right_dir = _require_dir(os.path.join(base, "right"), "Folder dataset right images")
   disparity_dir = os.path.join(base, "disparity")
@@ -393,12 +431,14 @@ def _folder(config, split):
     stem, left = os.path.splitext(name)[0], os.path.join(left_dir, name)
     right = _with_any_extension(right_dir, stem, _IMAGE_EXTENSIONS)
     if right is None:
-      raise FileNotFoundError(f"Left image {left} has no counterpart: expected {os.path.join(right_dir, stem)}"
-                              f"{{{','.join(_IMAGE_EXTENSIONS)}}}")
+      raise FileNotFoundError(
+          f"Left image {left} has no counterpart: expected {os.path.join(right_dir, stem)}"
+          f"{{{','.join(_IMAGE_EXTENSIONS)}}}")
     disparity = _with_any_extension(disparity_dir, stem, _DISPARITY_EXTENSIONS) if has_gt else None
     if has_gt and disparity is None:
-      raise FileNotFoundError(f"Left image {left} has no disparity: expected {os.path.join(disparity_dir, stem)}"
-                              f"{{{','.join(_DISPARITY_EXTENSIONS)}}}")
+      raise FileNotFoundError(
+          f"Left image {left} has no disparity: expected {os.path.join(disparity_dir, stem)}"
+          f"{{{','.join(_DISPARITY_EXTENSIONS)}}}")
     entries.append(Entry(name=stem, left=left, right=right, disparity=disparity))
   return entries, f"folder {base}"
 
@@ -438,14 +478,18 @@ def build(config, split):
   _check_choice(split, SPLITS, "split")
   if config.name == "synthetic":
     length = config.synthetic_length if split == "train" else config.synthetic_val_length
-    dataset = synthetic.SyntheticDataset(
-        seed=config.synthetic_seed + SPLITS.index(split), length=length, height=config.synthetic_height,
-        width=config.synthetic_width, max_disp=config.synthetic_max_disp,
-        integer_disparity=config.synthetic_integer_disparity, noise_std=config.synthetic_noise_std)
+    dataset = synthetic.SyntheticDataset(seed=config.synthetic_seed + SPLITS.index(split),
+                                         length=length,
+                                         height=config.synthetic_height,
+                                         width=config.synthetic_width,
+                                         max_disp=config.synthetic_max_disp,
+                                         integer_disparity=config.synthetic_integer_disparity,
+                                         noise_std=config.synthetic_noise_std)
     logging.info("Synthetic %s split: %r", split, dataset)
     return dataset
   if not config.root:
-    raise ValueError(f"data.root is empty: set --config.data.root to the directory of the {config.name} dataset")
+    raise ValueError(
+        f"data.root is empty: set --config.data.root to the directory of the {config.name} dataset")
   if not os.path.isdir(config.root):
     raise FileNotFoundError(f"data.root = {config.root!r} does not exist or is not a directory")
   entries, description = _FINDERS[config.name](config, split)

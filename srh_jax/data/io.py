@@ -70,7 +70,8 @@ def _parse_pfm_header(path):
   except ValueError:
     raise FormatError(f"{path}: bad PFM header {b' '.join(tokens)!r}") from None
   if width <= 0 or height <= 0 or scale == 0:
-    raise FormatError(f"{path}: bad PFM header {b' '.join(tokens)!r} (size and scale must be non-zero)")
+    raise FormatError(
+        f"{path}: bad PFM header {b' '.join(tokens)!r} (size and scale must be non-zero)")
   channels = 3 if magic == b"PF" else 1
   expected = data_offset + 4 * channels * width * height
   actual = os.path.getsize(path)
@@ -109,7 +110,8 @@ def read_pfm(path):
     # OpenCV returns colour images in BGR order.
     image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
   if image.shape[:2] != (height, width):
-    raise FormatError(f"{path}: decoded shape {image.shape} does not match the header {height}x{width}")
+    raise FormatError(
+        f"{path}: decoded shape {image.shape} does not match the header {height}x{width}")
   return np.ascontiguousarray(image, dtype=np.float32)
 
 
@@ -127,11 +129,14 @@ def write_pfm(path, array, *, little_endian=True):
   if array.ndim == 3 and array.shape[-1] == 1:
     array = array[..., 0]
   if not (array.ndim == 2 or (array.ndim == 3 and array.shape[-1] == 3)):
-    raise ValueError(f"write_pfm({path}): expected an (H, W) or (H, W, 3) array, got shape {array.shape}")
+    raise ValueError(
+        f"write_pfm({path}): expected an (H, W) or (H, W, 3) array, got shape {array.shape}")
   if little_endian:
-    ok, encoded = cv2.imencode(".pfm", cv2.cvtColor(array, cv2.COLOR_RGB2BGR) if array.ndim == 3 else array)
+    ok, encoded = cv2.imencode(".pfm",
+                               cv2.cvtColor(array, cv2.COLOR_RGB2BGR) if array.ndim == 3 else array)
     if not ok:
-      raise OSError(f"write_pfm: OpenCV could not encode an array of shape {array.shape} for {path}")
+      raise OSError(
+          f"write_pfm: OpenCV could not encode an array of shape {array.shape} for {path}")
     with open(path, "wb") as f:
       f.write(encoded.tobytes())
     return
@@ -180,10 +185,13 @@ def write_kitti_disparity(path, disparity, valid=None):
   path = os.fspath(path)
   disparity = np.asarray(disparity, np.float64)
   if disparity.ndim != 2:
-    raise ValueError(f"write_kitti_disparity({path}): expected an (H, W) disparity, got {disparity.shape}")
-  valid = np.isfinite(disparity) if valid is None else np.asarray(valid, bool) & np.isfinite(disparity)
+    raise ValueError(
+        f"write_kitti_disparity({path}): expected an (H, W) disparity, got {disparity.shape}")
+  valid = np.isfinite(disparity) if valid is None else np.asarray(valid,
+                                                                  bool) & np.isfinite(disparity)
   if valid.shape != disparity.shape:
-    raise ValueError(f"write_kitti_disparity({path}): valid {valid.shape} != disparity {disparity.shape}")
+    raise ValueError(
+        f"write_kitti_disparity({path}): valid {valid.shape} != disparity {disparity.shape}")
   values = disparity[valid]
   if values.size and (values.min() < 0 or np.round(values.max() * 256) > 65535):
     raise ValueError(
@@ -312,5 +320,6 @@ def read_calib(path):
         "ndisp": int(raw.get("ndisp", 0)),
     }
   except (ValueError, IndexError):
-    raise FormatError(f"{path}: cannot parse cam0={raw['cam0']!r} / baseline / doffs / ndisp") from None
+    raise FormatError(
+        f"{path}: cannot parse cam0={raw['cam0']!r} / baseline / doffs / ndisp") from None
   return {**raw, **calib}

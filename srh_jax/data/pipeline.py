@@ -66,8 +66,17 @@ class TrainTransform(grain.transforms.RandomMap):
     }
 
 
-def make_train_iterator(dataset, *, batch_size, crop_size, seed, augment, num_workers=0, max_disp=None,
-                        shard_options=None, prefetch_per_worker=2, read_threads=2):
+def make_train_iterator(dataset,
+                        *,
+                        batch_size,
+                        crop_size,
+                        seed,
+                        augment,
+                        num_workers=0,
+                        max_disp=None,
+                        shard_options=None,
+                        prefetch_per_worker=2,
+                        read_threads=2):
   """An endless iterator of shuffled, augmented training batches.
 
   Every epoch is a fresh permutation of the dataset (seeded); incomplete final batches are
@@ -95,13 +104,18 @@ def make_train_iterator(dataset, *, batch_size, crop_size, seed, augment, num_wo
   if batch_size <= 0:
     raise ValueError(f"make_train_iterator: batch_size must be positive, got {batch_size}")
   shard_options = shard_options or grain.sharding.NoSharding()
-  sampler = grain.samplers.IndexSampler(num_records=len(dataset), shard_options=shard_options, shuffle=True,
-                                        num_epochs=None, seed=int(seed))
+  sampler = grain.samplers.IndexSampler(num_records=len(dataset),
+                                        shard_options=shard_options,
+                                        shuffle=True,
+                                        num_epochs=None,
+                                        seed=int(seed))
   loader = grain.DataLoader(
       data_source=dataset,
       sampler=sampler,
-      operations=[TrainTransform(crop_size, augment, max_disp),
-                  grain.transforms.Batch(batch_size=batch_size, drop_remainder=True)],
+      operations=[
+          TrainTransform(crop_size, augment, max_disp),
+          grain.transforms.Batch(batch_size=batch_size, drop_remainder=True)
+      ],
       worker_count=num_workers,
       worker_buffer_size=prefetch_per_worker,
       shard_options=shard_options,

@@ -82,8 +82,11 @@ def _random_texture(rng, noise_coordinates, size):
   Returns:
     float32 (height, width, 3), values in about [0, 255].
   """
-  noise = cv2.warpAffine(_texture_bank()[rng.integers(_BANK_SIZE)], noise_coordinates, size,
-                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
+  noise = cv2.warpAffine(_texture_bank()[rng.integers(_BANK_SIZE)],
+                         noise_coordinates,
+                         size,
+                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_WRAP)
   if rng.random() < 0.3:
     # Two-colour patches with sharp edges, a little shading inside each.
     colours = rng.uniform(0, 255, (2, 3)).astype(np.float32)
@@ -100,7 +103,9 @@ def _random_polygon(rng, height, width, max_disp):
   """Vertices (K, 2) of an ellipse, star or blob in left-view coordinates (x, y)."""
   radius = np.exp(rng.uniform(np.log(0.04), np.log(0.35))) * np.sqrt(height * width)
   # Objects right of the left frame can still be seen in the right view.
-  centre = np.array([rng.uniform(-0.1 * width, width + 0.5 * max_disp), rng.uniform(-0.1 * height, 1.1 * height)])
+  centre = np.array(
+      [rng.uniform(-0.1 * width, width + 0.5 * max_disp),
+       rng.uniform(-0.1 * height, 1.1 * height)])
   kind = rng.integers(3)
   if kind == 0:
     angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
@@ -203,21 +208,27 @@ def generate(seed, index, height, width, max_disp, *, integer_disparity=False, n
   if height <= 0 or width <= 0:
     raise ValueError(f"synthetic.generate: height and width must be positive, got {height}x{width}")
   if max_disp < 2 + 2 * _MARGIN:
-    raise ValueError(f"synthetic.generate: max_disp must be at least {2 + 2 * _MARGIN}, got {max_disp}")
+    raise ValueError(
+        f"synthetic.generate: max_disp must be at least {2 + 2 * _MARGIN}, got {max_disp}")
   if seed < 0 or index < 0:
-    raise ValueError(f"synthetic.generate: seed and index must be non-negative, got {seed}, {index}")
+    raise ValueError(
+        f"synthetic.generate: seed and index must be non-negative, got {seed}, {index}")
   rng = np.random.default_rng([seed, index])
   # The background must cover every right-view pixel, whose left-view coordinate is x_r + D.
   canvas_width = width + int(np.ceil(max_disp))
-  views = []
-  for _ in range(2):
-    views.append((np.full((height, width), -np.inf, np.float32), np.zeros((height, width, 3), np.float32),
-                  np.full((height, width), -1, np.int16)))
+  # Per view: z-buffer (disparity of the nearest surface), colour, and which layer it is.
+  views = [(np.full((height, width), -np.inf, np.float32), np.zeros((height, width, 3), np.float32),
+            np.full((height, width), -1, np.int16)) for _ in range(2)]
   frame = np.array([[0, 0], [canvas_width, 0], [canvas_width, height], [0, height]], np.float64)
-  shapes = [frame] + [_random_polygon(rng, height, width, max_disp) for _ in range(rng.integers(6, 16))]
+  polygons = [_random_polygon(rng, height, width, max_disp) for _ in range(rng.integers(6, 16))]
+  shapes = [frame] + polygons
   for layer, vertices in enumerate(shapes):
     # The background is far and gently slanted so that objects in front of it are seen.
-    p0, px, py = _random_plane(rng, vertices, max_disp, integer_disparity, max_slope=0.1 if layer == 0 else 0.25,
+    p0, px, py = _random_plane(rng,
+                               vertices,
+                               max_disp,
+                               integer_disparity,
+                               max_slope=0.1 if layer == 0 else 0.25,
                                near_bias=3.0 if layer == 0 else 1.0)
     # The object's texture in left-view coordinates over its bounding box (the canvas extends
     # past the left frame to where right-view pixels look). Texture coordinates of left-view
@@ -228,7 +239,8 @@ def generate(seed, index, height, width, max_disp, *, integer_disparity=False, n
     cx0, cx1, cy0, cy1 = canvas_box
     scale, angle = np.exp(rng.uniform(np.log(0.2), np.log(1.0))), rng.uniform(0, 2 * np.pi)
     cos, sin = scale * np.cos(angle), scale * np.sin(angle)
-    to_texture = np.array([[cos, -sin, rng.uniform(0, _TEXTURE_SIZE)], [sin, cos, rng.uniform(0, _TEXTURE_SIZE)]])
+    to_texture = np.array([[cos, -sin, rng.uniform(0, _TEXTURE_SIZE)],
+                           [sin, cos, rng.uniform(0, _TEXTURE_SIZE)]])
     shift = np.array([[1, 0, cx0], [0, 1, cy0], [0, 0, 1]], np.float64)
     canvas = _random_texture(rng, to_texture @ shift, (cx1 - cx0, cy1 - cy0))
 
@@ -243,7 +255,8 @@ def generate(seed, index, height, width, max_disp, *, integer_disparity=False, n
 
     # Right view: x_r = x - D(x, y) = (1 - px) x - py y - p0, inverted as
     # x = (x_r + py y + p0) / (1 - px), the same plane seen from the other camera.
-    right_vertices = np.stack([vertices[:, 0] - (p0 + px * vertices[:, 0] + py * vertices[:, 1]), vertices[:, 1]], -1)
+    right_vertices = np.stack(
+        [vertices[:, 0] - (p0 + px * vertices[:, 0] + py * vertices[:, 1]), vertices[:, 1]], -1)
     right_box = _bbox(right_vertices, width, height, pad=0)
     if right_box is None:
       continue
@@ -251,7 +264,9 @@ def generate(seed, index, height, width, max_disp, *, integer_disparity=False, n
     a1, a2, a3 = 1 / (1 - px), py / (1 - px), p0 / (1 - px)
     # Right-box pixel (u, v) -> canvas pixel (x - cx0, y - cy0).
     to_canvas = np.array([[a1, a2, a1 * x0 + a2 * y0 + a3 - cx0], [0, 1, y0 - cy0]])
-    colour = cv2.warpAffine(canvas, to_canvas, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    colour = cv2.warpAffine(canvas,
+                            to_canvas, (x1 - x0, y1 - y0),
+                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                             borderMode=cv2.BORDER_REPLICATE)
     xs = np.arange(x0, x1, dtype=np.float64)[None, :]
     ys = np.arange(y0, y1, dtype=np.float64)[:, None]
@@ -306,7 +321,8 @@ class SyntheticDataset:
     index = int(index)
     if not -self.length <= index < self.length:
       raise IndexError(f"SyntheticDataset index {index} out of range for length {self.length}")
-    return generate(self.seed, index % self.length, self.height, self.width, self.max_disp, **self.options)
+    return generate(self.seed, index % self.length, self.height, self.width, self.max_disp,
+                    **self.options)
 
   def __repr__(self):
     return (f"SyntheticDataset(seed={self.seed}, length={self.length}, height={self.height}, "

@@ -107,16 +107,17 @@ def random_scale(sample, rng, scale_log2, min_size=(0, 0)):
     a new dict with the resized arrays.
   """
   height, width = sample["left"].shape[:2]
-  scale = max(2.0 ** rng.uniform(*scale_log2), min_size[0] / height, min_size[1] / width)
+  scale = max(2.0**rng.uniform(*scale_log2), min_size[0] / height, min_size[1] / width)
   new_h, new_w = max(int(np.ceil(height * scale)), 1), max(int(np.ceil(width * scale)), 1)
   out = dict(sample)
   for key in ("left", "right"):
     out[key] = cv2.resize(sample[key], (new_w, new_h), interpolation=cv2.INTER_LINEAR)
-  out["disparity"] = cv2.resize(sample["disparity"], (new_w, new_h), interpolation=cv2.INTER_NEAREST) * np.float32(
-      new_w / width)
+  out["disparity"] = cv2.resize(sample["disparity"], (new_w, new_h),
+                                interpolation=cv2.INTER_NEAREST) * np.float32(new_w / width)
   for key in ("valid", "nocc"):
     if key in sample:
-      out[key] = cv2.resize(sample[key].astype(np.uint8), (new_w, new_h), interpolation=cv2.INTER_NEAREST) > 0
+      out[key] = cv2.resize(sample[key].astype(np.uint8), (new_w, new_h),
+                            interpolation=cv2.INTER_NEAREST) > 0
   return out
 
 
@@ -142,10 +143,11 @@ def _apply_jitter(image, params, grey_mean):
   image = np.clip(grey + (image - grey) * params["saturation"], 0, 255)
   # Hue: rotate the chroma plane (I, Q) of YIQ, which leaves luma and greys unchanged.
   angle = 2 * np.pi * params["hue"]
-  rotation = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
+  rotation = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)],
+                       [0, np.sin(angle), np.cos(angle)]])
   hue = (np.linalg.inv(_RGB_TO_YIQ) @ rotation @ _RGB_TO_YIQ).astype(np.float32)
   image = np.clip(image @ hue.T, 0, 255)
-  return 255 * (image / 255) ** np.float32(params["gamma"])
+  return 255 * (image / 255)**np.float32(params["gamma"])
 
 
 def photometric_jitter(left, right, rng, config):
@@ -211,7 +213,8 @@ def augment(sample, crop_size, rng, config):
     sample = random_scale(sample, rng, config["scale_log2"], min_size=crop_size)
   sample = random_crop(sample, crop_size, rng)
   if config["photometric"]:
-    sample["left"], sample["right"] = photometric_jitter(sample["left"], sample["right"], rng, config)
+    sample["left"], sample["right"] = photometric_jitter(sample["left"], sample["right"], rng,
+                                                         config)
   if config["occlusion"] and rng.random() < config["occlusion_prob"]:
     sample["right"] = occlude_right(sample["right"], rng, config["occlusion_size"])
   return sample

@@ -11,7 +11,8 @@ for one pair, two folders or two glob patterns of pairs:
   srh-predict 'MiddEval3/trainingQ/*/im0.png' 'MiddEval3/trainingQ/*/im1.png' \
       --checkpoint converted/sceneflow --max_disp 256 --calib auto --depth --ply --out out/
 
-and the variables checkpoint that `srh_jax.convert_pytorch` writes and predict reads:
+The command line reads either a training checkpoint (`srh_jax.checkpoints`) or a
+variables checkpoint, the form `srh_jax.convert_pytorch` writes for the released weights:
 a directory holding an orbax checkpoint of {"params", "batch_stats"} under `variables/`
 and the model fields (max_disp at training, aggregation) in `model.json`.
 """
@@ -31,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from srh_jax import checkpoints
 from srh_jax import visualize
 from srh_jax.data import io
 from srh_jax.data import transforms
@@ -138,26 +140,48 @@ def save_variables(path, variables, model_config, *, source="", overwrite=False)
 
 
 def load_variables(path):
-  """Reads a variables checkpoint written by `save_variables` (or `convert_pytorch`).
+  """Reads model variables for inference from either kind of checkpoint.
 
   Args:
-    path: the checkpoint directory.
+    path: a variables checkpoint written by `save_variables` (or `convert_pytorch`), or a
+      training checkpoint of `srh_jax.checkpoints`: a run's workdir, its checkpoints
+      folder or one step's folder (the latest step unless a step's folder is given).
 
   Returns:
-    (variables {"params", "batch_stats"}, model_config dict of `MODEL_FIELDS`).
+    (variables {"params", "batch_stats"}, model_config dict of the `MODEL_FIELDS` known).
   """
   path = os.path.abspath(os.fspath(path))
+  if os.path.isfile(path):
+    raise FileNotFoundError(f"{path} is a file, not a checkpoint directory (a PyTorch file: "
+                            "convert it with python -m srh_jax.convert_pytorch)")
   model_file = os.path.join(path, MODEL_FILE)
   if not os.path.isfile(model_file):
-    hint = (" (a PyTorch file: convert it with python -m srh_jax.convert_pytorch)"
-            if os.path.isfile(path) else "")
-    raise FileNotFoundError(f"{path} is not a variables checkpoint: no {MODEL_FILE}{hint}")
+    try:
+      variables, _ = checkpoints.load_variables(path)
+    except FileNotFoundError as e:
+      raise FileNotFoundError(f"{path} is neither a variables checkpoint (no {MODEL_FILE}) nor a "
+                              f"training checkpoint ({e})") from None
+    return variables, _training_model_config(path)
   with open(model_file) as f:
     meta = json.load(f)
   if meta.get("format") != _FORMAT:
     raise ValueError(f"{model_file}: format {meta.get('format')!r}, expected {_FORMAT!r}")
   variables = ocp.StandardCheckpointer().restore(os.path.join(path, VARIABLES_SUBDIR))
   return variables, meta["model"]
+
+
+def _training_model_config(path):
+  """The `MODEL_FIELDS` recorded in a training checkpoint's config item."""
+  # pylint: disable-next=protected-access
+  directory, step = checkpoints._resolve(path)
+  with ocp.CheckpointManager(directory) as manager:
+    config = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+  model_config = {}
+  if "max_disp" in config:
+    model_config["max_disp"] = config["max_disp"]
+  if "aggregation" in config.get("model", {}):
+    model_config["aggregation"] = config["model"]["aggregation"]
+  return model_config
 
 
 @functools.lru_cache(maxsize=4)
@@ -340,8 +364,9 @@ def _parse_args(argv):
   parser.add_argument("left", help="left image, folder of left images, or glob pattern")
   parser.add_argument("right", help="right image, folder of right images, or glob pattern")
   weights = parser.add_mutually_exclusive_group(required=True)
-  weights.add_argument("--checkpoint", help="variables checkpoint directory (see "
-                       "srh_jax.convert_pytorch), or a released PyTorch .pth file (needs torch)")
+  weights.add_argument("--checkpoint", help="a training run's workdir or checkpoint folder, a "
+                       "variables checkpoint (see srh_jax.convert_pytorch), or a released "
+                       "PyTorch .pth file (needs torch)")
   weights.add_argument("--random_init", type=int, metavar="SEED",
                        help="random weights: for timing and memory checks only")
   parser.add_argument("--max_disp", type=int,

@@ -10,6 +10,7 @@ import json
 import os
 import pathlib
 
+import cv2
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -246,3 +247,13 @@ def test_command_line(converted, torch_side, tmp_path, capsys):
     convert_pytorch.main([str(path), str(out)])
   convert_pytorch.main([str(path), str(out), "--overwrite"])
   assert os.path.isdir(out / inference.VARIABLES_SUBDIR)
+
+  # srh-predict takes the .pth file itself too, with the same result.
+  image = np.random.default_rng(7).integers(0, 256, (200, 250, 3), dtype=np.uint8)
+  assert cv2.imwrite(str(tmp_path / "im.png"), image)
+  for checkpoint, name in ((path, "from_pth"), (out, "from_dir")):
+    inference.main([str(tmp_path / "im.png")] * 2 + ["--checkpoint", str(checkpoint),
+                                                     "--max_disp", "16", "--npy", "--out",
+                                                     str(tmp_path / name)])
+  np.testing.assert_array_equal(np.load(tmp_path / "from_pth/im.npy"),
+                                np.load(tmp_path / "from_dir/im.npy"))

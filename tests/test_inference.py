@@ -11,9 +11,12 @@ import sys
 import warnings
 
 import cv2
+import jax
+import ml_collections
 import numpy as np
 import pytest
 
+from srh_jax import checkpoints
 from srh_jax import inference
 from srh_jax import visualize
 from srh_jax.data import io
@@ -133,12 +136,29 @@ def test_find_pairs(tmp_path):
 
 
 def test_load_variables_errors(tmp_path):
-  with pytest.raises(FileNotFoundError, match="not a variables checkpoint"):
+  with pytest.raises(FileNotFoundError, match="neither a variables checkpoint .* nor a training"):
     inference.load_variables(tmp_path)
+  (tmp_path / "model.pth").write_bytes(b"")
+  with pytest.raises(FileNotFoundError, match="convert it with python -m srh_jax.convert_pytorch"):
+    inference.load_variables(tmp_path / "model.pth")
   (tmp_path / "keep.txt").write_text("user data")
   with pytest.raises(FileExistsError, match="not removing it"):
     inference.save_variables(tmp_path, {"params": {}, "batch_stats": {}}, {}, overwrite=True)
   assert (tmp_path / "keep.txt").exists()
+
+
+def test_load_variables_from_a_training_checkpoint(tmp_path):
+  variables = inference.random_variables(0)
+  state = {"step": np.int32(7), "params": variables["params"],
+           "batch_stats": variables["batch_stats"], "opt_state": {"mu": np.zeros(3, np.float32)}}
+  config = ml_collections.ConfigDict({"max_disp": 64, "model": {"aggregation": "srh"}})
+  ckpt = checkpoints.Checkpointer(tmp_path / "checkpoints")
+  ckpt.save(7, state, config, {"position": 7})
+  ckpt.close()
+  loaded, model_config = inference.load_variables(tmp_path)
+  assert model_config == {"max_disp": 64, "aggregation": "srh"}
+  assert jax.tree.structure(loaded) == jax.tree.structure(variables)
+  jax.tree.map(np.testing.assert_array_equal, loaded, variables)
 
 
 def test_different_sizes_are_an_error(tmp_path):

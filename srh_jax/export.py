@@ -1,0 +1,105 @@
+"""Serialises SRH-Net's evaluation function with `jax.export` (StableHLO), weights included.
+
+  python -m srh_jax.export --checkpoint converted/kitti --height 375 --width 1242 \
+      --max_disp 192 srhnet_kitti.jax
+
+The file runs without this codebase, with jax alone:
+
+  exported = jax.export.deserialize(open("srhnet_kitti.jax", "rb").read())
+  disparity = exported.call(left, right)  # uint8 (B, 375, 1242, 3) each -> float32 (B, 375, 1242)
+
+The exported function does what `srh_jax.predict` does: per-image standardisation, zero
+padding at the top and left to `inference.padded_size`, the network, and the crop back.
+The batch size is symbolic; height, width and max_disp are fixed at export time.
+"""
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+
+from srh_jax import inference
+from srh_jax.models import srhnet
+
+
+def _standardize(image):
+  """`transforms.standardize` in jax.numpy: (B, H, W, 3) -> zero mean, unit std per channel."""
+  image = image.astype(jnp.float32)
+  mean = image.mean(axis=(1, 2), keepdims=True)
+  std = image.std(axis=(1, 2), keepdims=True)
+  return (image - mean) / jnp.maximum(std, 1e-6)
+
+
+def evaluation_function(variables, height, width, max_disp, **model_options):
+  """The jittable function that maps uint8 image pairs to disparity, weights closed over.
+
+  Args:
+    variables: {"params", "batch_stats"}.
+    height, width: the image size the function takes.
+    max_disp: disparity range (a multiple of 4).
+    **model_options: further `SRHNet` fields (aggregation, regression, ...).
+
+  Returns:
+    fn(left, right): uint8 (B, height, width, 3) each -> float32 (B, height, width).
+  """
+  inference.check_max_disp(max_disp)
+  model = srhnet.SRHNet(max_disp=max_disp, **model_options)
+  padded_h, padded_w = inference.padded_size(height, width)
+  pad = ((0, 0), (padded_h - height, 0), (padded_w - width, 0), (0, 0))
+
+  def fn(left, right):
+    left = jnp.pad(_standardize(left), pad)
+    right = jnp.pad(_standardize(right), pad)
+    return model.apply(variables, left, right)[:, padded_h - height:, padded_w - width:]
+
+  return fn
+
+
+def export(variables, height, width, max_disp, *, platforms=("cpu",), **model_options):
+  """Exports `evaluation_function` for a symbolic batch size.
+
+  Args:
+    variables, height, width, max_disp, **model_options: as `evaluation_function`.
+    platforms: the platforms to lower for ("cpu", "cuda", "rocm", "tpu"); one file can
+      hold several.
+
+  Returns:
+    the `jax.export.Exported`; `.serialize()` gives the bytes to store.
+  """
+  fn = evaluation_function(variables, height, width, max_disp, **model_options)
+  batch, = jax.export.symbolic_shape("b")
+  image = jax.ShapeDtypeStruct((batch, height, width, 3), jnp.uint8)
+  return jax.export.export(jax.jit(fn), platforms=tuple(platforms))(image, image)
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(prog="python -m srh_jax.export",
+                                   description=__doc__.split("\n\n")[0])
+  parser.add_argument("out", help="file to write the serialised function to")
+  parser.add_argument("--checkpoint", required=True, help="variables checkpoint directory")
+  parser.add_argument("--height", type=int, required=True, help="image height")
+  parser.add_argument("--width", type=int, required=True, help="image width")
+  parser.add_argument("--max_disp", type=int, required=True, help="disparity range, multiple of 4")
+  parser.add_argument("--platforms", default="cpu",
+                      help="comma-separated platforms to lower for, e.g. cpu,cuda (default cpu)")
+  parser.add_argument("--regression", default="streaming", choices=("streaming", "volume"),
+                      help="'streaming' (default) keeps memory flat in max_disp")
+  args = parser.parse_args(argv)
+  try:
+    inference.check_max_disp(args.max_disp)
+  except ValueError as e:
+    parser.error(str(e))
+  variables, model_config = inference.load_variables(args.checkpoint)
+  exported = export(variables, args.height, args.width, args.max_disp,
+                    platforms=args.platforms.split(","), regression=args.regression,
+                    aggregation=model_config.get("aggregation", "srh"))
+  data = exported.serialize()
+  with open(args.out, "wb") as f:
+    f.write(data)
+  print(f"wrote {args.out} ({len(data) / 2**20:.1f} MiB): uint8 (B, {args.height}, {args.width}, 3)"
+        f" x 2 -> disparity (B, {args.height}, {args.width}), max_disp {args.max_disp}, "
+        f"platforms {','.join(exported.platforms)}")
+
+
+if __name__ == "__main__":
+  main()

@@ -76,7 +76,8 @@ def main(argv=None):
   parser = argparse.ArgumentParser(prog="python -m srh_jax.export",
                                    description=__doc__.split("\n\n")[0])
   parser.add_argument("out", help="file to write the serialised function to")
-  parser.add_argument("--checkpoint", required=True, help="variables checkpoint directory")
+  parser.add_argument("--checkpoint", required=True,
+                      help="a variables checkpoint or a training run's workdir / checkpoint")
   parser.add_argument("--height", type=int, required=True, help="image height")
   parser.add_argument("--width", type=int, required=True, help="image width")
   parser.add_argument("--max_disp", type=int, required=True, help="disparity range, multiple of 4")

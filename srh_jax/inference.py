@@ -428,23 +428,30 @@ def _load_weights(args):
   return load_variables(args.checkpoint)
 
 
-def _pair_calibration(args, left_path, width, height):
-  """(focal, baseline, doffs, cx, cy) for one pair, or None without calibration."""
-  if args.focal is not None:
-    return args.focal, args.baseline, args.doffs, (width - 1) / 2, (height - 1) / 2
-  if not args.calib:
-    return None
-  path = (os.path.join(os.path.dirname(left_path), "calib.txt") if args.calib == "auto"
-          else args.calib)
-  calib = io.read_calib(path)
-  cx, cy = _principal_point(calib)
-  return calib["focal_length"], calib["baseline"], calib["doffs"], cx, cy
+def _calibrations(args, pairs):
+  """{left path: (focal, baseline, doffs, cx, cy)}, read before any pair runs.
+
+  With --focal and --baseline the principal point is None: the image centre.
+  """
+  if not (args.depth or args.ply):
+    return {}
+  calibrations = {}
+  for left_path, _, _ in pairs:
+    if args.focal is not None:
+      calibrations[left_path] = (args.focal, args.baseline, args.doffs, None, None)
+      continue
+    calib = io.read_calib(os.path.join(os.path.dirname(left_path), "calib.txt")
+                          if args.calib == "auto" else args.calib)
+    calibrations[left_path] = (calib["focal_length"], calib["baseline"], calib["doffs"],
+                               *_principal_point(calib))
+  return calibrations
 
 
 def main(argv=None):
   """Runs the command line (`srh-predict --help`); argv defaults to sys.argv[1:]."""
   args = _parse_args(argv)
   pairs = find_pairs(args.left, args.right)
+  calibrations = _calibrations(args, pairs)
   variables, model_config = _load_weights(args)
   max_disp = args.max_disp or model_config.get("max_disp", 192)
   inputs = {os.path.abspath(p) for pair in pairs for p in pair[:2]}
@@ -482,9 +489,10 @@ def main(argv=None):
       io.write_kitti_disparity(output(".png"), disparity)
     if args.npy:
       np.save(output(".npy"), disparity)
-    calibration = _pair_calibration(args, left_path, w, h)
-    if calibration is not None:
-      focal, baseline, doffs, cx, cy = calibration
+    if left_path in calibrations:
+      focal, baseline, doffs, cx, cy = calibrations[left_path]
+      if cx is None:
+        cx, cy = (w - 1) / 2, (h - 1) / 2
       depth = depth_from_disparity(disparity, focal, baseline, doffs)
       if args.depth:
         io.write_pfm(output("_depth.pfm"), depth)

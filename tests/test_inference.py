@@ -169,6 +169,16 @@ def test_different_sizes_are_an_error(tmp_path):
     _run([tmp_path / "l.png", tmp_path / "r.png", "--pfm", "--out", tmp_path])
 
 
+def test_missing_calibration_fails_before_running(tmp_path):
+  left, right = _pair(0)
+  _write_rgb(tmp_path / "scene/im0.png", left)
+  _write_rgb(tmp_path / "scene/im1.png", right)
+  with pytest.raises(FileNotFoundError, match="scene/calib.txt"):
+    _run([tmp_path / "scene/im0.png", tmp_path / "scene/im1.png", "--depth", "--calib", "auto"])
+  with pytest.raises(SystemExit):
+    _run([tmp_path / "scene/im0.png", tmp_path / "scene/im1.png", "--ply"])
+
+
 def test_single_pair_outputs(tmp_path, capsys):
   left, right = _pair(2)
   _write_rgb(tmp_path / "in/left.png", left)

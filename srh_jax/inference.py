@@ -360,7 +360,11 @@ def find_pairs(left, right):
 
 def _parse_args(argv):
   parser = argparse.ArgumentParser(
-      prog="srh-predict", description="SRH-Net disparity (and depth) for rectified stereo pairs.")
+      prog="srh-predict", description="SRH-Net disparity (and depth) for rectified stereo pairs.",
+      epilog="Outputs go to OUT/NAME*, NAME the left image's path relative to the common folder "
+      "of the left images, without extension. Depth and points are in the baseline's unit "
+      "(millimetres for calib.txt). Pairs whose features are vertically offset by more than "
+      "1 px get a warning. The first pair of each size includes compilation time.")
   parser.add_argument("left", help="left image, folder of left images, or glob pattern")
   parser.add_argument("right", help="right image, folder of right images, or glob pattern")
   weights = parser.add_mutually_exclusive_group(required=True)

@@ -458,6 +458,9 @@ def main(argv=None):
   calibrations = _calibrations(args, pairs)
   variables, model_config = _load_weights(args)
   max_disp = args.max_disp or model_config.get("max_disp", 192)
+  if args.png and max_disp >= 256:
+    raise ValueError(f"--png (KITTI 16-bit, d * 256) holds disparities below 256 px but max_disp "
+                     f"is {max_disp}; use --pfm or --npy")
   inputs = {os.path.abspath(p) for pair in pairs for p in pair[:2]}
   # With a folder-wide colour scale the colour images wait for the last pair.
   folder_colors = {}

@@ -169,7 +169,7 @@ def test_different_sizes_are_an_error(tmp_path):
     _run([tmp_path / "l.png", tmp_path / "r.png", "--pfm", "--out", tmp_path])
 
 
-def test_missing_calibration_fails_before_running(tmp_path):
+def test_errors_before_running(tmp_path):
   left, right = _pair(0)
   _write_rgb(tmp_path / "scene/im0.png", left)
   _write_rgb(tmp_path / "scene/im1.png", right)
@@ -177,6 +177,9 @@ def test_missing_calibration_fails_before_running(tmp_path):
     _run([tmp_path / "scene/im0.png", tmp_path / "scene/im1.png", "--depth", "--calib", "auto"])
   with pytest.raises(SystemExit):
     _run([tmp_path / "scene/im0.png", tmp_path / "scene/im1.png", "--ply"])
+  with pytest.raises(ValueError, match="disparities below 256 px but max_disp is 256"):
+    inference.main([str(tmp_path / "scene/im0.png"), str(tmp_path / "scene/im1.png"),
+                    "--random_init", "0", "--max_disp", "256", "--png"])
 
 
 def test_single_pair_outputs(tmp_path, capsys):

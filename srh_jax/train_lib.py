@@ -171,7 +171,7 @@ def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights):
   params = optax.apply_updates(state.params, updates)
   metrics = {"loss": loss,
              "epe": losses.end_point_error(disparity, batch["disparity"], batch["valid"], max_disp),
-             "grad_norm": optax.global_norm(grads),
+             "grad_norm": optax.tree.norm(grads),
              "learning_rate": jnp.asarray(schedule(state.step), jnp.float32)}
   for i, partial in enumerate(partials):
     metrics[f"loss_d{i + 1}"] = partial
@@ -379,11 +379,16 @@ def train_and_evaluate(config, workdir):
       shard_options=(grain.sharding.ShardByJaxProcess(drop_remainder=True)
                      if jax.process_count() > 1 else None))
 
-  rng = jax.random.key(config.seed)
+  # XLA:CPU compiles the threefry bits of ~400 initialisers for minutes; RngBitGenerator keys
+  # compile several times faster (the key only seeds the initialisation).
+  rng = jax.random.key(config.seed, impl="rbg")
   ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=config.keep_checkpoints)
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   if ckpt.latest_step() is not None:
-    state, _, data_state = ckpt.restore(jax.eval_shape(programs.init, rng))
+    replicated = sharding.replicated(mesh)
+    abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=replicated),
+                            jax.eval_shape(programs.init, rng))
+    state, _, data_state = ckpt.restore(abstract)
     iterator.set_state(data_state)
     logging.info("Resumed from %s at step %d", ckpt.directory, int(state.step))
   else:

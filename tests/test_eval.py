@@ -1,0 +1,107 @@
+"""Tests of srh_jax/eval_lib.py: metrics.json and per_image.csv against metrics recomputed here
+from the saved predictions, at full resolution on images that need padding."""
+
+import csv
+import json
+import os
+
+import jax
+import numpy as np
+import optax
+import pytest
+
+from configs import synthetic as synthetic_config
+from srh_jax import checkpoints
+from srh_jax import eval_lib
+from srh_jax import train_lib
+from srh_jax.data import datasets
+from srh_jax.data import io
+from srh_jax.models import srhnet
+
+MAX_DISP = 16
+HEIGHT, WIDTH = 250, 260  # padded to 256 x 272 by predict
+
+
+def _random_variables():
+  """Random variables of the right structure (no init compile); running variances positive."""
+  image = jax.ShapeDtypeStruct((1, 256, 256, 3), np.float32)
+  abstract = jax.eval_shape(srhnet.SRHNet(max_disp=MAX_DISP).init, jax.random.key(0), image, image)
+  rng = np.random.default_rng(0)
+  fill = lambda path, a: (np.ones(a.shape, np.float32) if path[-1].key == "var" else
+                          0.05 * rng.standard_normal(a.shape, np.float32))
+  return jax.tree_util.tree_map_with_path(fill, abstract)
+
+
+@pytest.fixture(scope="module")
+def evaluation(tmp_path_factory):
+  root = tmp_path_factory.mktemp("eval")
+  variables = _random_variables()
+  state = train_lib.TrainState(step=np.int32(7), params=variables["params"],
+                               batch_stats=variables["batch_stats"],
+                               opt_state=optax.sgd(0.1).init(variables["params"]))
+  config = synthetic_config.get_config()
+  config.max_disp = MAX_DISP
+  config.data.synthetic_max_disp = 24  # some ground truth beyond max_disp, excluded by the mask
+  config.data.synthetic_height, config.data.synthetic_width = HEIGHT, WIDTH
+  config.data.synthetic_val_length = 2
+  config.eval_split = "val"
+  ckpt = checkpoints.Checkpointer(root / "run" / "checkpoints")
+  ckpt.save(7, state, config, {})
+  ckpt.close()
+  summary = eval_lib.evaluate_checkpoint(config, str(root / "run"), str(root / "out"),
+                                         save_predictions=True, progress=False)
+  return config, root / "out", summary
+
+
+def _expected_metrics(error, gt):
+  return {"epe": error.mean(), "bad1": 100 * np.mean(error > 1), "bad2": 100 * np.mean(error > 2),
+          "bad3": 100 * np.mean(error > 3),
+          "d1": 100 * np.mean((error > 3) & (error > 0.05 * gt))}
+
+
+def test_metrics_json_matches_metrics_recomputed_from_saved_predictions(evaluation):
+  config, out, summary = evaluation
+  with open(out / "metrics.json") as f:
+    written = json.load(f)
+  assert written["dataset"] == "synthetic" and written["split"] == "val"
+  assert written["num_images"] == 2 and written["max_disp"] == MAX_DISP
+  assert written["checkpoint_step"] == 7
+  assert "pooled" in written["protocol"]["aggregate"]
+  samples = datasets.build(config.data, "val")
+  errors, gts, per_image = [], [], []
+  for sample in (samples[0], samples[1]):
+    prediction = io.read_pfm(out / "predictions" / f"{sample['name']}.pfm")
+    assert prediction.shape == (HEIGHT, WIDTH)
+    assert os.path.exists(out / "predictions" / f"{sample['name']}.png")
+    gt = sample["disparity"]
+    mask = sample["valid"] & (gt < MAX_DISP)
+    assert 0 < mask.sum() < mask.size
+    errors.append(np.abs(prediction - gt)[mask])
+    gts.append(gt[mask])
+    per_image.append(_expected_metrics(errors[-1], gts[-1]))
+  pooled = _expected_metrics(np.concatenate(errors), np.concatenate(gts))
+  for key, value in pooled.items():
+    np.testing.assert_allclose(written[key], value, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(written["pooled"][key], value, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(written["mean_over_images"][key],
+                               np.mean([m[key] for m in per_image]), rtol=1e-5, atol=1e-6)
+  assert "noc/epe" in written
+  assert summary == {**written, "checkpoint": summary["checkpoint"]}
+
+  with open(out / "per_image.csv") as f:
+    rows = list(csv.DictReader(f))
+  assert [r["name"] for r in rows] == [samples[0]["name"], samples[1]["name"]]
+  for row, expected in zip(rows, per_image):
+    for key, value in expected.items():
+      np.testing.assert_allclose(float(row[key]), value, rtol=1e-5, atol=1e-6)
+
+
+def test_image_indices_are_evenly_spaced_or_all():
+  assert eval_lib.image_indices(10, -1) == list(range(10))
+  assert eval_lib.image_indices(10, 3) == [0, 4, 9]  # round(4.5) = 4 (banker's rounding)
+  assert eval_lib.image_indices(3, 5) == [0, 1, 2]
+
+
+def test_unknown_aggregate_names_the_config_field():
+  with pytest.raises(ValueError, match="eval_aggregate"):
+    eval_lib.summarize(None, dataset="x", split="val", max_disp=16, aggregate="median")

@@ -1,0 +1,184 @@
+"""End-to-end tests of srh_jax/train_lib.py on a tiny synthetic config (256x256, batch 1, D = 16).
+
+The compiled train step is shared by every run of this module (train_lib builds it once per
+setup), so the cost is one compilation plus a handful of steps.
+"""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from configs import synthetic
+from srh_jax import checkpoints
+from srh_jax import train_lib
+
+NUM_STEPS = 4
+
+
+def _tiny_config(num_samples):
+  config = synthetic.get_config()
+  config.max_disp = 16
+  config.data.synthetic_max_disp = 16
+  config.data.synthetic_height = 256
+  config.data.synthetic_width = 256  # = the crop: no random crop, each sample is one fixed batch
+  config.data.synthetic_length = num_samples
+  config.data.synthetic_val_length = 1
+  config.crop_size = (256, 256)
+  config.batch_size = 1
+  config.num_train_steps = NUM_STEPS
+  config.learning_rate = 2e-3
+  config.log_every_steps = 1
+  config.checkpoint_every_steps = 2
+  config.eval_every_steps = 0  # only at the end
+  config.num_eval_images = 1
+  config.num_eval_images_to_log = 1
+  config.progress_bar = False
+  return config
+
+
+def _records(workdir, name="metrics.jsonl"):
+  with open(os.path.join(workdir, name)) as f:
+    return [json.loads(line) for line in f]
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+  """An uninterrupted run of NUM_STEPS steps over two synthetic pairs (two distinct batches)."""
+  workdir = str(tmp_path_factory.mktemp("reference"))
+  config = _tiny_config(num_samples=2)
+  state = train_lib.train_and_evaluate(config, workdir)
+  return config, workdir, state
+
+
+def test_loss_goes_down_and_everything_is_logged(reference_run):
+  _, workdir, state = reference_run
+  records = _records(workdir)
+  assert [r["step"] for r in records] == list(range(1, NUM_STEPS + 1))
+  assert {"loss", "loss_d1", "loss_d2", "epe", "learning_rate", "steps_per_sec"} <= set(records[0])
+  for r in records:  # the total is the weighted sum of the two partial losses
+    np.testing.assert_allclose(r["loss"], 0.4 * r["loss_d1"] + 1.2 * r["loss_d2"], rtol=1e-5)
+  # Each epoch of two steps sees both pairs once: compare the same data before and after.
+  first = records[0]["loss"] + records[1]["loss"]
+  last = records[-2]["loss"] + records[-1]["loss"]
+  assert last < 0.8 * first, [r["loss"] for r in records]
+  assert int(state.step) == NUM_STEPS
+  assert sorted(int(n) for n in os.listdir(os.path.join(workdir, "checkpoints")) if n.isdigit()) == [2, 4]
+  (evaluation,) = _records(workdir, "eval_metrics.jsonl")
+  assert evaluation["step"] == NUM_STEPS and np.isfinite(evaluation["epe"])
+  events = os.listdir(os.path.join(workdir, "tensorboard"))
+  assert any(name.startswith("events.out.tfevents") for name in events)
+
+
+def test_interrupted_and_resumed_run_continues_exactly(reference_run, tmp_path, monkeypatch):
+  config, reference_dir, _ = reference_run
+  reference = {r["step"]: r["loss"] for r in _records(reference_dir)}
+  # What an interrupted run leaves behind: the reference run's checkpoint of step 2.
+  shutil.copytree(os.path.join(reference_dir, "checkpoints", "2"),
+                  os.path.join(tmp_path, "checkpoints", "2"))
+
+  # SIGINT arrives while step 3 is prepared: the run finishes step 3, saves it and returns.
+  place = train_lib.sharding.shard_batch
+  def interrupt_once(batch, mesh):
+    monkeypatch.setattr(train_lib.sharding, "shard_batch", place)
+    os.kill(os.getpid(), signal.SIGINT)
+    return place(batch, mesh)
+  monkeypatch.setattr(train_lib.sharding, "shard_batch", interrupt_once)
+  state = train_lib.train_and_evaluate(config, str(tmp_path))
+  assert int(state.step) == 3
+  assert checkpoints.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 3
+
+  state = train_lib.train_and_evaluate(config, str(tmp_path))
+  assert int(state.step) == NUM_STEPS
+  resumed = _records(tmp_path)
+  assert [r["step"] for r in resumed] == [3, 4]
+  # The same batches through the same state: the losses are those of the uninterrupted run.
+  for r in resumed:
+    np.testing.assert_allclose(r["loss"], reference[r["step"]], rtol=1e-5)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(reference_run, tmp_path, monkeypatch):
+  config, reference_dir, _ = reference_run
+  shutil.copytree(os.path.join(reference_dir, "checkpoints", "4"),
+                  os.path.join(tmp_path, "checkpoints", "4"))
+  config = config.copy_and_resolve_references()
+  config.num_train_steps = NUM_STEPS + 1
+  place = train_lib.sharding.shard_batch
+  corrupt = lambda batch, mesh: place({**batch, "left": batch["left"] * np.nan}, mesh)
+  monkeypatch.setattr(train_lib.sharding, "shard_batch", corrupt)
+  with pytest.raises(FloatingPointError, match=r"step 5.*step 4"):
+    train_lib.train_and_evaluate(config, str(tmp_path))
+  assert checkpoints.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 4
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("loss_weights", (1.0,), "loss_weights"),
+    ("crop_size", (240, 576), "crop_size"),
+    ("max_disp", 30, "max_disp"),
+])
+def test_bad_config_names_the_field(field, value, match):
+  config = _tiny_config(num_samples=1)
+  config[field] = value
+  with pytest.raises(ValueError, match=match):
+    train_lib.check_config(config)
+
+
+def test_missing_dataset_root_names_the_config_field(tmp_path):
+  config = _tiny_config(num_samples=1)
+  config.data.name = "kitti2015"
+  config.data.root = str(tmp_path / "nowhere")
+  with pytest.raises(FileNotFoundError, match="data.root"):
+    train_lib.train_and_evaluate(config, str(tmp_path / "work"))
+
+
+def test_learning_rate_drops_at_the_configured_epoch():
+  config = _tiny_config(num_samples=1)
+  config.lr_drop_epochs = (400,)
+  schedule = train_lib.create_learning_rate_schedule(config, steps_per_epoch=60)
+  np.testing.assert_allclose([schedule(0), schedule(23_999), schedule(24_000)],
+                             [2e-3, 2e-3, 2e-4], rtol=1e-6)
+
+
+_TWO_DEVICE_SCRIPT = """
+import jax
+import numpy as np
+from srh_jax import sharding, train_lib
+from srh_jax.data import pipeline, synthetic, transforms
+from srh_jax.models import srhnet
+
+assert len(jax.devices()) == 2, jax.devices()
+model = srhnet.SRHNet(max_disp=16)
+image = jax.ShapeDtypeStruct((1, 256, 256, 3), np.float32)
+abstract = jax.eval_shape(model.init, jax.random.key(0), image, image)
+rng = np.random.default_rng(0)  # any variables do; random ones skip compiling init
+variables = jax.tree.map(lambda a: 0.1 * rng.standard_normal(a.shape, np.float32), abstract)
+dataset = synthetic.SyntheticDataset(seed=0, length=2, height=256, width=256, max_disp=16)
+batch = next(pipeline.make_train_iterator(dataset, batch_size=2, crop_size=(256, 256), seed=0,
+                                          augment=transforms.default_augment_config(), max_disp=16))
+losses = []
+for devices in (jax.devices()[:1], jax.devices()):
+  mesh = sharding.make_mesh(devices)
+  loss_fn = jax.jit(lambda variables, batch: train_lib.compute_loss(
+      variables["params"], variables["batch_stats"], batch, model=model, max_disp=16,
+      loss_weights=(0.4, 1.2))[0], in_shardings=(sharding.replicated(mesh), sharding.batch_sharding(mesh)))
+  losses.append(float(loss_fn(variables, sharding.shard_batch(batch, mesh))))
+print("LOSSES", *losses)
+"""
+
+
+def test_first_loss_on_two_devices_equals_one_device(tmp_path):
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")])
+  result = subprocess.run([sys.executable, "-c", _TWO_DEVICE_SCRIPT], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=600)
+  assert result.returncode == 0, result.stderr[-3000:]
+  one, two = map(float, result.stdout.split("LOSSES")[1].split())
+  assert np.isfinite(one) and one > 0
+  np.testing.assert_allclose(two, one, rtol=1e-5)

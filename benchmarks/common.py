@@ -1,0 +1,219 @@
+"""Shared pieces of the benchmark scripts: models, inputs, the passes, XLA analyses.
+
+Not a script: `memory_scaling.py` and `speed.py` import it (run them from the
+repository root with PYTHONPATH=.). XLA reads XLA_FLAGS when jax is first imported,
+so the scripts set it from their --xla_flags option before importing this module.
+
+A training step here is the gradient of the training loss with respect to the
+parameters (value_and_grad, BatchNorm statistics updated); no optimiser update.
+"""
+
+import os
+import platform
+import resource
+import subprocess
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from srh_jax.models import aggregation
+from srh_jax.models import cost
+from srh_jax.models import features
+from srh_jax.models import regression
+from srh_jax.models import srhnet
+
+# Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.
+LOSS_WEIGHTS = {"srh": (0.4, 1.2), "stacked_gru": (1.0,), "cnn3d": (0.5, 0.7, 1.0)}
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+GIB = 2.0 ** 30
+
+
+def parse_size(text):
+  """'256x512' -> (256, 512)."""
+  try:
+    h, w = (int(v) for v in text.lower().split("x"))
+  except ValueError:
+    raise ValueError(f"image size {text!r} is not of the form HEIGHTxWIDTH, e.g. 256x512")
+  return h, w
+
+
+def csv(kind):
+  """An argparse type for comma-separated lists of `kind`."""
+  return lambda text: [kind(v) for v in text.split(",") if v]
+
+
+def make_model(aggregation_name="srh", max_disp=192, regression_mode="volume", remat="step",
+               dtype="float32"):
+  return srhnet.SRHNet(max_disp=max_disp, aggregation=aggregation_name, remat=remat,
+                       regression=regression_mode, dtype=DTYPES[dtype])
+
+
+def init_variables(model, seed=0):
+  """Random variables of `model`. The weights do not depend on image size or max_disp,
+  so they are created at the smallest size and range (a cheap compile)."""
+  small = model.clone(max_disp=16)
+  left, right = image_pair(1, 256, 256, seed)
+  return jax.jit(small.init)(jax.random.key(seed), left, right)
+
+
+def image_pair(batch, height, width, seed=0):
+  keys = jax.random.split(jax.random.key(seed + 1))
+  return tuple(jax.random.normal(k, (batch, height, width, 3), jnp.float32) for k in keys)
+
+
+def ground_truth(batch, height, width, max_disp, seed=0):
+  """Uniform disparities in [0, max_disp], so some pixels fall outside the loss mask."""
+  return jax.random.uniform(jax.random.key(seed + 2), (batch, height, width), jnp.float32,
+                            0.0, float(max_disp))
+
+
+def smooth_l1(pred, gt, mask):
+  err = jnp.abs(pred - gt)
+  loss = jnp.where(err < 1.0, 0.5 * err * err, err - 0.5)
+  return jnp.sum(jnp.where(mask, loss, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def eval_fn(model):
+  """(variables, left, right) -> (B, H, W) disparity."""
+  return lambda variables, left, right: model.apply(variables, left, right)
+
+
+def train_fn(model):
+  """(variables, left, right, gt) -> ((loss, batch_stats), grads w.r.t. params)."""
+  weights = LOSS_WEIGHTS[model.aggregation]
+
+  def loss_fn(params, batch_stats, left, right, gt):
+    disps, updates = model.apply({"params": params, "batch_stats": batch_stats}, left, right,
+                                 train=True, mutable=["batch_stats"])
+    mask = (gt > 0) & (gt < model.max_disp)
+    loss = sum(w * smooth_l1(d, gt, mask) for w, d in zip(weights, disps))
+    return loss, updates["batch_stats"]
+
+  grad = jax.value_and_grad(loss_fn, has_aux=True)
+  return lambda variables, left, right, gt: grad(variables["params"], variables["batch_stats"],
+                                                 left, right, gt)
+
+
+def pass_args(model, mode, batch, height, width, variables):
+  left, right = image_pair(batch, height, width)
+  if mode == "eval":
+    return eval_fn(model), (variables, left, right)
+  if mode == "train":
+    return train_fn(model), (variables, left, right,
+                             ground_truth(batch, height, width, model.max_disp))
+  raise ValueError(f"mode must be 'eval' or 'train', got {mode!r}")
+
+
+def memory_analysis(compiled):
+  """XLA's compile-time buffer sizes of a compiled function, in bytes."""
+  m = compiled.memory_analysis()
+  out = {"temp": m.temp_size_in_bytes, "arguments": m.argument_size_in_bytes,
+         "outputs": m.output_size_in_bytes, "aliased": m.alias_size_in_bytes,
+         "code": m.generated_code_size_in_bytes}
+  out["total"] = out["temp"] + out["arguments"] + out["outputs"] - out["aliased"]
+  return out
+
+
+def flops_of(fn, *args):
+  """FLOPs of one call of `fn` from XLA's cost analysis of its compiled form.
+
+  XLA counts the body of a while loop (a scan) once, whatever its trip count.
+  """
+  analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+  if isinstance(analysis, (list, tuple)):
+    analysis = analysis[0]
+  return float(analysis.get("flops", 0.0))
+
+
+def step_module(model):
+  return {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep}[
+      model.aggregation](model.dtype)
+
+
+def pass_flops(model, mode, batch, height, width, variables):
+  """FLOPs of one pass, counting every disparity step of the recurrent sweep.
+
+  The whole pass is compiled once; since XLA counts a scan body once, (steps - 1)
+  times the FLOPs of one step compiled on its own are added: for evaluation one
+  forward step; for training the step's forward plus backward (jax.vjp), plus one
+  more forward where the step is rematerialised (remat "step"). Returns None for
+  remat "nested" (two nested loops) only.
+  """
+  fn, args = pass_args(model, mode, batch, height, width, variables)
+  total = flops_of(fn, *args)
+  if model.aggregation == "cnn3d":
+    return total
+  if mode == "train" and model.remat == "nested":
+    return None
+  steps = model.max_disp // 4 + 1
+  step = step_module(model)
+  train = mode == "train"
+  h, w = height // 4, width // 4
+  f = jnp.zeros((batch, h, w, 32), model.dtype)
+  padded = cost.pad_right_features(f, steps)
+  state = step.initial_state(f)
+  params = {"params": variables["params"]["aggregator"]}
+
+  def one_step(p, s, fl, fr):
+    return step.apply(p, s, cost.cost_map(fl, fr, steps // 2), train)
+
+  if not train:
+    return total + (steps - 1) * flops_of(one_step, params, state, f, padded)
+
+  def step_vjp(p, s, fl, fr):
+    out, back = jax.vjp(one_step, p, s, fl, fr)
+    return back(jax.tree.map(jnp.ones_like, out))
+
+  body = flops_of(step_vjp, params, state, f, padded)
+  if model.remat == "step":
+    body += flops_of(one_step, params, state, f, padded)
+  return total + (steps - 1) * body
+
+
+def feature_flops(batch, height, width, dtype="float32"):
+  """FLOPs of the feature extractor on both views (for the per-stage table)."""
+  extractor = features.FeatureExtractor(DTYPES[dtype])
+  image = jnp.zeros((2 * batch, height, width, 3), jnp.float32)
+  variables = jax.jit(extractor.init)(jax.random.key(0), image)
+  return flops_of(lambda v, x: extractor.apply(v, x), variables, image)
+
+
+def regression_flops(batch, height, width, max_disp, mode):
+  costs = jnp.zeros((batch, max_disp // 4 + 1, height // 4, width // 4), jnp.float32)
+  return flops_of(lambda c: regression.regress(c, max_disp, height, width, mode), costs)
+
+
+def peak_rss_bytes():
+  """Peak resident set size of this process so far."""
+  return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def available_bytes():
+  """MemAvailable from /proc/meminfo."""
+  with open("/proc/meminfo") as f:
+    for line in f:
+      if line.startswith("MemAvailable:"):
+        return int(line.split()[1]) * 1024
+  raise RuntimeError("MemAvailable missing from /proc/meminfo")
+
+
+def load_average():
+  with open("/proc/loadavg") as f:
+    return [float(v) for v in f.read().split()[:3]]
+
+
+def machine():
+  """A short description of the machine and the software."""
+  cpu = platform.processor()
+  try:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+    cpu = fields.get("Model name", cpu).strip()
+  except (OSError, subprocess.CalledProcessError):
+    pass
+  return {"cpu": cpu, "cores": len(os.sched_getaffinity(0)),
+          "memory_gib": round(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / GIB, 1),
+          "jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__,
+          "python": platform.python_version()}

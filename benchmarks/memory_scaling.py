@@ -1,0 +1,234 @@
+"""Memory of evaluation and training against image size and max_disp, per aggregator.
+
+For every configuration (aggregation x mode x regression x max_disp x image size) a
+fresh process, run under /usr/bin/time -v, compiles the pass, reports XLA's
+compile-time memory analysis (temp, arguments, outputs) and, unless --no-rss, runs
+one pass; its peak resident set size is the figure compared with the release.
+Configurations whose XLA estimate exceeds --limit_gib (or the memory available now)
+are recorded as not fitting and never run; a process over --timeout is killed.
+
+Results accumulate in a JSON file (a rerun replaces the records it measures again),
+which is rendered as a Markdown table and two plots (memory against image size at
+--plot_max_disp, and against max_disp at --plot_size).
+
+  PYTHONPATH=. python benchmarks/memory_scaling.py --aggregations srh,cnn3d \
+      --modes eval --sizes 256x512,384x1248 --max_disps 96,192
+  PYTHONPATH=. python benchmarks/memory_scaling.py --report_only
+"""
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+SIZES = "256x512,384x1248,544x960,1024x2048"
+KEY_FIELDS = ("aggregation", "mode", "regression", "remat", "max_disp", "size", "dtype",
+              "batch", "xla_flags")
+
+
+def worker(config, limit_gib, run_pass):
+  """Runs in the child process (XLA_FLAGS set by the parent): compile, analyse, maybe run
+  one pass; prints JSON lines."""
+  import jax
+  from benchmarks import common
+
+  model = common.make_model(config["aggregation"], config["max_disp"], config["regression"],
+                            config["remat"], config["dtype"])
+  height, width = common.parse_size(config["size"])
+  variables = common.init_variables(model)
+  fn, args = common.pass_args(model, config["mode"], config["batch"], height, width, variables)
+  start = time.perf_counter()
+  compiled = jax.jit(fn).lower(*args).compile()
+  report = {"xla": common.memory_analysis(compiled),
+            "compile_s": round(time.perf_counter() - start, 1),
+            "rss_after_compile": common.peak_rss_bytes()}
+  estimate = report["xla"]["total"]
+  available = common.available_bytes()
+  if estimate > limit_gib * common.GIB:
+    report["status"] = f"does not fit (XLA estimate {estimate / common.GIB:.1f} GiB)"
+  elif estimate > available - common.GIB:
+    report["status"] = (f"does not fit now (XLA estimate {estimate / common.GIB:.1f} GiB, "
+                        f"{available / common.GIB:.1f} GiB available)")
+  elif run_pass:
+    print(json.dumps(report), flush=True)
+    start = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    report["pass_s"] = round(time.perf_counter() - start, 2)
+    report["status"] = "ok"
+  else:
+    report["status"] = "compiled"
+  print(json.dumps(report), flush=True)
+
+
+def measure(config, args):
+  """Runs `worker` for one configuration in a fresh process; returns its record."""
+  cmd = ["/usr/bin/time", "-v", sys.executable, os.path.abspath(__file__), "--worker",
+         json.dumps(config), "--limit_gib", str(args.limit_gib)] + ([] if args.rss else
+                                                                     ["--no-rss"])
+  env = dict(os.environ, XLA_FLAGS=config["xla_flags"], PYTHONPATH=os.pathsep.join(
+      [os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+       os.environ.get("PYTHONPATH", "")]))
+  record = dict(config, load_before=_load())
+  proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          env=env, start_new_session=True)
+  try:
+    out, err = proc.communicate(timeout=args.timeout)
+    timed_out = False
+  except subprocess.TimeoutExpired:
+    os.killpg(proc.pid, signal.SIGKILL)
+    out, err = proc.communicate()
+    timed_out = True
+  lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+  if lines:
+    record.update(lines[-1])
+  rss = re.search(r"Maximum resident set size \(kbytes\): (\d+)", err)
+  if timed_out:
+    record["status"] = f"timeout (> {args.timeout} s)"
+  elif proc.returncode:
+    tail = [line for line in err.splitlines() if line.strip() and "\t" not in line][-3:]
+    killed = "signal 9" in err or proc.returncode in (137, -9)
+    record["status"] = ("out of memory (killed)" if killed else
+                        f"failed (exit {proc.returncode}): {' | '.join(tail)[-300:]}")
+  elif rss and record.get("status") == "ok":
+    record["peak_rss"] = int(rss.group(1)) * 1024
+  record["load_after"] = _load()
+  return record
+
+
+def _load():
+  with open("/proc/loadavg") as f:
+    return [float(v) for v in f.read().split()[:3]]
+
+
+def _key(record):
+  return tuple(record.get(k) for k in KEY_FIELDS)
+
+
+def _gib(value):
+  return "" if value is None else f"{value / 2 ** 30:.2f}"
+
+
+def markdown(records):
+  lines = ["| aggregation | mode | regression | remat | max_disp | size | XLA temp GiB | "
+           "XLA args GiB | XLA out GiB | XLA total GiB | peak RSS GiB | pass s | status | "
+           "load |",
+           "|" + "---|" * 14]
+  order = lambda r: (r["aggregation"], r["mode"], r["regression"], r["remat"],
+                     [int(v) for v in r["size"].split("x")], r["max_disp"])
+  for r in sorted(records, key=order):
+    xla = r.get("xla", {})
+    lines.append(
+        f"| {r['aggregation']} | {r['mode']} | {r['regression']} | "
+        f"{r['remat'] if r['mode'] == 'train' else '-'} | {r['max_disp']} | {r['size']} | "
+        f"{_gib(xla.get('temp'))} | {_gib(xla.get('arguments'))} | {_gib(xla.get('outputs'))} | "
+        f"{_gib(xla.get('total'))} | {_gib(r.get('peak_rss'))} | {r.get('pass_s', '')} | "
+        f"{r.get('status', '')} | {r['load_before'][0]:.1f} |")
+  return "\n".join(lines) + "\n"
+
+
+def plot(records, path_size, path_disp, plot_max_disp, plot_size):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  def curves(ax, mode, metric, select, xkey):
+    groups = {}
+    for r in records:
+      value = r.get("xla", {}).get("total") if metric == "xla" else r.get("peak_rss")
+      if r["mode"] != mode or value is None or not select(r):
+        continue
+      label = f"{r['aggregation']} / {r['regression']}" + (
+          f" / remat {r['remat']}" if mode == "train" else "")
+      groups.setdefault(label, []).append((xkey(r), value / 2 ** 30))
+    for label, points in sorted(groups.items()):
+      points.sort()
+      ax.plot([p[0] for p in points], [p[1] for p in points], "o-", label=label)
+    ax.set_title(f"{mode}: {'XLA temp + args + outputs' if metric == 'xla' else 'peak RSS'}")
+    ax.set_ylabel("GiB")
+    ax.grid(alpha=0.3)
+    if groups:
+      ax.legend(fontsize=7)
+
+  pixels = lambda r: (lambda h, w: h * w / 1e6)(*(int(v) for v in r["size"].split("x")))
+  for path, select, xkey, xlabel in (
+      (path_size, lambda r: r["max_disp"] == plot_max_disp, pixels,
+       f"megapixels (max_disp {plot_max_disp})"),
+      (path_disp, lambda r: r["size"] == plot_size, lambda r: r["max_disp"],
+       f"max_disp (image {plot_size})")):
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    for row, mode in enumerate(("eval", "train")):
+      for col, metric in enumerate(("xla", "rss")):
+        curves(axes[row, col], mode, metric, select, xkey)
+        axes[row, col].set_xlabel(xlabel)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  from benchmarks import common
+  parser.add_argument("--aggregations", type=common.csv(str), default="srh,stacked_gru,cnn3d")
+  parser.add_argument("--modes", type=common.csv(str), default="eval,train")
+  parser.add_argument("--regressions", type=common.csv(str), default="volume,streaming")
+  parser.add_argument("--max_disps", type=common.csv(int), default="96,192,384,768")
+  parser.add_argument("--sizes", type=common.csv(str), default=SIZES)
+  parser.add_argument("--remat", default="step", help="training rematerialisation")
+  parser.add_argument("--dtype", default="float32", choices=sorted(common.DTYPES))
+  parser.add_argument("--batch", type=int, default=1)
+  parser.add_argument("--xla_flags", default=os.environ.get("XLA_FLAGS", ""))
+  parser.add_argument("--rss", action=argparse.BooleanOptionalAction, default=True,
+                      help="run one pass per configuration and measure its peak RSS")
+  parser.add_argument("--limit_gib", type=float, default=16.0,
+                      help="never run a configuration whose XLA estimate exceeds this")
+  parser.add_argument("--timeout", type=float, default=600.0, help="seconds per configuration")
+  parser.add_argument("--results", default="benchmarks/results/memory_scaling.json")
+  parser.add_argument("--table", default="benchmarks/results/memory_scaling.md")
+  parser.add_argument("--plot_size_path", default="docs/memory_vs_size.png")
+  parser.add_argument("--plot_disp_path", default="docs/memory_vs_max_disp.png")
+  parser.add_argument("--plot_max_disp", type=int, default=192)
+  parser.add_argument("--plot_size", default="384x1248")
+  parser.add_argument("--report_only", action="store_true",
+                      help="only render the table and plots from the results file")
+  parser.add_argument("--worker", help=argparse.SUPPRESS)
+  args = parser.parse_args()
+  if args.worker:
+    worker(json.loads(args.worker), args.limit_gib, args.rss)
+    return
+
+  records = {}
+  if os.path.exists(args.results):
+    with open(args.results) as f:
+      records = {_key(r): r for r in json.load(f)["records"]}
+  if not args.report_only:
+    for agg in args.aggregations:
+      for mode in args.modes:
+        for reg in args.regressions:
+          for size in args.sizes:
+            for max_disp in args.max_disps:
+              config = {"aggregation": agg, "mode": mode, "regression": reg,
+                        "remat": args.remat if mode == "train" else "none",
+                        "max_disp": max_disp, "size": size, "dtype": args.dtype,
+                        "batch": args.batch, "xla_flags": args.xla_flags}
+              record = measure(config, args)
+              record["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+              records[_key(record)] = record
+              print(markdown([record]).splitlines()[-1], flush=True)
+              os.makedirs(os.path.dirname(args.results), exist_ok=True)
+              with open(args.results, "w") as f:
+                json.dump({"machine": common.machine(), "records": list(records.values())}, f,
+                          indent=1)
+  table = markdown(list(records.values()))
+  with open(args.table, "w") as f:
+    f.write(table)
+  print(table)
+  plot(list(records.values()), args.plot_size_path, args.plot_disp_path, args.plot_max_disp,
+       args.plot_size)
+
+
+if __name__ == "__main__":
+  main()

@@ -76,6 +76,11 @@ def check_config(config):
   for field in ("log_every_steps", "checkpoint_every_steps"):
     if config[field] <= 0:
       raise ValueError(f"config.{field} must be positive, got {config[field]}")
+  if config.eval_max_disp > 0 and config.eval_max_disp % 4:
+    raise ValueError(f"config.eval_max_disp must be a multiple of 4 (or -1), got {config.eval_max_disp}")
+  if config.eval_aggregate not in eval_lib.AGGREGATES:
+    raise ValueError(f"config.eval_aggregate must be one of {eval_lib.AGGREGATES}, got "
+                     f"{config.eval_aggregate!r}")
   eval_lib.model_options(config)
 
 

@@ -117,10 +117,25 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(reference_run, tmp_
   assert checkpoints.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 4
 
 
+def test_init_checkpoint_loads_the_variables_of_another_run(reference_run):
+  _, reference_dir, final = reference_run
+  mesh = train_lib.sharding.make_mesh()
+  fresh = final.replace(params=jax.tree.map(np.zeros_like, final.params), step=np.int32(0))
+  state = train_lib._init_from_checkpoint(fresh, reference_dir, mesh)  # latest: step 4
+  for a, b in zip(jax.tree.leaves((state.params, state.batch_stats)),
+                  jax.tree.leaves((final.params, final.batch_stats))):
+    np.testing.assert_array_equal(a, b)
+  assert int(state.step) == 0
+  other = fresh.replace(params={"other_model": fresh.params})
+  with pytest.raises(ValueError, match="init_checkpoint"):
+    train_lib._init_from_checkpoint(other, reference_dir, mesh)
+
+
 @pytest.mark.parametrize("field, value, match", [
     ("loss_weights", (1.0,), "loss_weights"),
     ("crop_size", (240, 576), "crop_size"),
     ("max_disp", 30, "max_disp"),
+    ("eval_aggregate", "median", "eval_aggregate"),
 ])
 def test_bad_config_names_the_field(field, value, match):
   config = _tiny_config(num_samples=1)

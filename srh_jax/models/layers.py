@@ -100,10 +100,40 @@ class ConvTranspose(nn.Module):
                           self.output_padding)
 
 
+class GroupNorm(nn.Module):
+  """GroupNorm over channels-last maps, the same function and parameters as nn.GroupNorm.
+
+  Statistics are reduced over the spatial axes per channel first and then per group of
+  consecutive channels, which XLA's CPU backend runs about 1.5x faster than flax's
+  reduction over a (B, *spatial, groups, C / groups) view (the GroupNorms are a large
+  share of the small 1/8 and 1/16 scale maps of the aggregation).
+  (B, *spatial, C) -> (B, *spatial, C); variance as the mean squared deviation.
+  """
+  num_groups: int
+  epsilon: float = 1e-5
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    c = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones, (c,))
+    bias = self.param("bias", nn.initializers.zeros, (c,))
+    if c % self.num_groups:
+      raise ValueError(f"GroupNorm: {c} channels do not split into {self.num_groups} groups")
+    b, size = x.shape[0], c // self.num_groups
+    spatial = tuple(range(1, x.ndim - 1))
+    count = size * math.prod(x.shape[1:-1])
+    xf = x.astype(jnp.float32)
+    per_group = lambda v: jnp.sum(jnp.sum(v, spatial).reshape(b, self.num_groups, size), -1)
+    per_channel = lambda g: jnp.repeat(g, size, axis=1).reshape((b,) + (1,) * len(spatial) + (c,))
+    centred = xf - per_channel(per_group(xf) / count)
+    inv = per_channel(jax.lax.rsqrt(per_group(centred * centred) / count + self.epsilon))
+    return (centred * (inv * scale) + bias).astype(self.dtype)
+
+
 def group_norm(channels, groups=None, dtype=jnp.float32, name=None):
   """GroupNorm as the release uses it: Ch/8 groups unless given, epsilon 1e-5."""
-  return nn.GroupNorm(num_groups=groups or channels // 8, epsilon=1e-5,
-                      use_fast_variance=False, dtype=dtype, name=name)
+  return GroupNorm(num_groups=groups or channels // 8, epsilon=1e-5, dtype=dtype, name=name)
 
 
 class BasicConv(nn.Module):

@@ -11,6 +11,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 conv_kernel_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
@@ -66,6 +67,8 @@ def conv_transpose(x, kernel, stride, padding, output_padding=0):
   """
   nd = kernel.ndim - 2
   ks = kernel.shape[:nd]
+  if nd == 2 and ks == (4, 4) and stride == 2 and padding == 1 and not output_padding:
+    return _conv_transpose_4x4_s2(x, kernel)
   # A transposed convolution is a convolution of the stride-dilated input with the
   # spatially flipped kernel, padded by k - 1 - padding on each side.
   flipped = jnp.flip(kernel, axis=tuple(range(nd)))
@@ -75,6 +78,42 @@ def conv_transpose(x, kernel, stride, padding, output_padding=0):
       x, flipped.astype(x.dtype), window_strides=(1,) * nd, padding=pads,
       lhs_dilation=(stride,) * nd,
       dimension_numbers=(f"N{spatial}C", f"{spatial}IO", f"N{spatial}C"))
+
+
+# Output row 2m takes input rows m - 1 and m through kernel rows 3 and 1; row 2m + 1
+# takes rows m and m + 1 through kernel rows 2 and 0 (out = 2 * in - 1 + k).
+_PHASE_TAPS = np.array([[3, 1], [2, 0]])
+
+
+def _conv_transpose_4x4_s2(x, kernel):
+  """The 4x4 stride-2 padding-1 transposed convolution as one matrix product.
+
+  Each of the four output phases (row and column parity) is a 2x2 convolution of the
+  input, so the 2x2 patches of the input (B, h + 1, w + 1, 4 Cin) times a (4 Cin, 4 Cout)
+  matrix give all four, which are then interleaved. The same function as the
+  stride-dilated form, without its multiplications by inserted zeros; written as a
+  product because XLA's CPU backend takes 20x longer for the kernel gradient of either
+  convolution form (even-sized windows) than for this product's.
+
+  Args:
+    x: (B, h, w, Cin).
+    kernel: (4, 4, Cin, Cout).
+
+  Returns:
+    (B, 2h, 2w, Cout).
+  """
+  b, h, w, cin = x.shape
+  cout = kernel.shape[-1]
+  # (a, ty, b, tx, Cin, Cout) -> (ty, tx, Cin, a, b, Cout): phase (a, b), tap (ty, tx).
+  phases = kernel[_PHASE_TAPS][:, :, _PHASE_TAPS]
+  phases = phases.transpose(1, 3, 4, 0, 2, 5).reshape(4 * cin, 4 * cout).astype(x.dtype)
+  padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+  patches = jnp.concatenate(
+      [padded[:, ty:ty + h + 1, tx:tx + w + 1] for ty in range(2) for tx in range(2)], -1)
+  y = jnp.dot(patches, phases).reshape(b, h + 1, w + 1, 2, 2, cout)
+  # Patch p covers input rows p - 1 and p: phase a sits at p = m + a.
+  rows = [jnp.stack([y[:, a:a + h, c:c + w, a, c] for c in range(2)], 3) for a in range(2)]
+  return jnp.stack(rows, 2).reshape(b, 2 * h, 2 * w, cout)
 
 
 class ConvTranspose(nn.Module):

@@ -2,9 +2,15 @@
 
   python train.py --config=configs/synthetic.py --workdir=/tmp/srh_synthetic
 
-The smallest input the model takes (256x256), batch 1 and D = 32 keep a step to seconds on a
-CPU; the loss falls within the first minutes. Pairs are rendered on the fly (256x320, disparities
-below 32) and evaluated at full resolution on the synthetic val split.
+The smallest input the model takes (256x256 crops), batch 1 and D = 32 keep a step as cheap as
+the model allows, which on a 2-core CPU is still tens of seconds (the backward pass dominates).
+Pairs are rendered on the fly (256x320, disparities below 32), every one new, and
+evaluated at full resolution on the synthetic val split; at batch 1 the loss is noisy over the
+first tens of steps. To see the optimisation work within minutes on a CPU, overfit one pair:
+
+  python train.py --config=configs/synthetic.py --workdir=/tmp/srh_overfit \
+      --config.data.synthetic_length=1 --config.data.synthetic_width=256 \
+      --config.num_train_steps=8 --config.log_every_steps=1 --config.num_eval_images=0
 """
 
 from configs import default
@@ -26,8 +32,8 @@ def get_config():
   config.num_train_steps = 200
   config.learning_rate = 1e-3
   config.log_every_steps = 5
-  config.eval_every_steps = 100
+  config.eval_every_steps = 50
   config.num_eval_images = 4
   config.num_eval_images_to_log = 2
-  config.checkpoint_every_steps = 50
+  config.checkpoint_every_steps = 25
   return config

@@ -289,15 +289,27 @@ class _StopRequest:
     return self
 
   def _handle(self, signum, frame):
+    del frame
     if self.signal is not None and signum == signal.SIGINT:
       raise KeyboardInterrupt
-    self.signal = signum
     logging.warning("Received %s: saving a checkpoint after this step",
                     signal.Signals(signum).name)
+    if self.signal is None:
+      self.signal = signum
 
   def __exit__(self, *exc):
     for sig, handler in self._previous.items():
       signal.signal(sig, handler)
+
+
+def _check_finite(history, step, directory, last_saved):
+  """Raises FloatingPointError if a step in `history` (metrics up to `step`) was not finite."""
+  finite = [bool(np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"])) for m in history]
+  if not all(finite):
+    raise FloatingPointError(
+        f"non-finite loss or gradient at step {step - len(history) + 1 + finite.index(False)}; "
+        f"stopping without saving. The last good checkpoint in {directory} (step {last_saved}) is "
+        "kept; lower config.learning_rate or set config.grad_clip_norm")
 
 
 def _truncate_jsonl(path, last_step):
@@ -419,6 +431,10 @@ def train_and_evaluate(config, workdir):
       while step < total_steps and stop.signal is None:
         batch = sharding.shard_batch(next(iterator), mesh)
         state, metrics = programs.train_step(state, batch)
+        if pending:
+          # At most one step in flight ahead of the host: the bar's rate is true and a signal is
+          # answered within about two steps.
+          jax.block_until_ready(pending[-1])
         step += 1
         bar.update(1)
         pending.append(metrics)
@@ -426,16 +442,11 @@ def train_and_evaluate(config, workdir):
         log_now = step % config.log_every_steps == 0 or is_last
         eval_now = evaluating and (is_last or (config.eval_every_steps > 0 and
                                                step % config.eval_every_steps == 0))
-        save_now = step % config.checkpoint_every_steps == 0 or is_last or stop.signal is not None
+        save_now = step % config.checkpoint_every_steps == 0 or is_last
         if not (log_now or eval_now or save_now):
           continue
         history = jax.device_get(pending)
-        finite = [bool(np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"])) for m in history]
-        if not all(finite):
-          raise FloatingPointError(
-              f"non-finite loss or gradient at step {step - len(history) + 1 + finite.index(False)};"
-              f" stopping without saving. The last good checkpoint in {ckpt.directory} (step "
-              f"{last_saved}) is kept; lower config.learning_rate or set config.grad_clip_norm")
+        _check_finite(history, step, ckpt.directory, last_saved)
         if log_now:
           record = {"step": step, **{k: float(np.mean([m[k] for m in history])) for k in history[0]}}
           record["steps_per_sec"] = len(history) / (time.time() - tick)
@@ -453,6 +464,10 @@ def train_and_evaluate(config, workdir):
         if eval_now:
           _evaluate(config, state, eval_data, step, writer, workdir)
           tick = time.time()
+      if stop.signal is not None and step != last_saved:
+        # The signal came while the host waited for the last step.
+        _check_finite(jax.device_get(pending), step, ckpt.directory, last_saved)
+        ckpt.save(step, state, config, iterator.get_state())
     finally:
       ckpt.close()
       if writer is not None:

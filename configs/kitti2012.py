@@ -1,4 +1,4 @@
-"""KITTI 2012 fine-tuning from a Scene Flow checkpoint: 800 epochs, lr 1e-3 then 1e-4 after epoch 400.
+"""KITTI 2012 fine-tuning from a Scene Flow checkpoint: 800 epochs, lr 1e-3, 1e-4 after epoch 400.
 
   python train.py --config=configs/kitti2012.py --workdir=runs/kitti2012 \
       --config.data.root=/data/kitti2012 --config.init_checkpoint=runs/sceneflow/checkpoints

@@ -32,7 +32,8 @@ DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 def model_options(config):
   """The `SRHNet` fields of config.model (all but max_disp), as `predict` takes them."""
   if config.model.dtype not in DTYPES:
-    raise ValueError(f"config.model.dtype must be one of {tuple(DTYPES)}, got {config.model.dtype!r}")
+    raise ValueError(f"config.model.dtype must be one of {tuple(DTYPES)}, got "
+                     f"{config.model.dtype!r}")
   return {"aggregation": config.model.aggregation, "remat": config.model.remat,
           "regression": config.model.regression, "dtype": DTYPES[config.model.dtype]}
 

@@ -1,4 +1,4 @@
-"""Data parallelism over a `jax.sharding.Mesh`: the batch is split over devices, the state replicated.
+"""Data parallelism over a `jax.sharding.Mesh`: batch split over the devices, state replicated.
 
 With the batch sharded along the "data" axis and every parameter replicated, the jitted train step
 is one SPMD program whose semantics are those of a single device on the global batch: XLA inserts
@@ -67,4 +67,5 @@ def shard_batch(batch, mesh):
     dict of global jax.Arrays with leading axis B, sharded along "data".
   """
   sharding = batch_sharding(mesh)
-  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()}
+  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
+          for k, v in batch.items()}

@@ -60,15 +60,15 @@ def check_config(config):
                      f"{config.model.aggregation!r}")
   heads = NUM_HEADS[config.model.aggregation]
   if len(config.loss_weights) != heads:
-    raise ValueError(f"config.loss_weights = {tuple(config.loss_weights)} has {len(config.loss_weights)} "
-                     f"entries but aggregation {config.model.aggregation!r} has {heads} heads; give "
-                     "one weight per head (e.g. 0.4,1.2 for srh; 1.0 for stacked_gru; 0.5,0.7,1.0 "
-                     "for cnn3d)")
+    raise ValueError(f"config.loss_weights = {tuple(config.loss_weights)} has "
+                     f"{len(config.loss_weights)} entries but aggregation "
+                     f"{config.model.aggregation!r} has {heads} heads; give one weight per head "
+                     "(e.g. (0.4, 1.2) for srh, (1.0,) for stacked_gru, (0.5, 0.7, 1.0) for cnn3d)")
   if config.max_disp <= 0 or config.max_disp % 4:
     raise ValueError(f"config.max_disp must be a positive multiple of 4, got {config.max_disp}")
   if len(config.crop_size) != 2 or any(s % 16 or s < 256 for s in config.crop_size):
-    raise ValueError(f"config.crop_size = {tuple(config.crop_size)} must be (height, width), each a "
-                     "multiple of 16 and at least 256 (the model's smallest input)")
+    raise ValueError(f"config.crop_size = {tuple(config.crop_size)} must be (height, width), "
+                     "each a multiple of 16 and at least 256 (the model's smallest input)")
   if config.batch_size <= 0:
     raise ValueError(f"config.batch_size must be positive, got {config.batch_size}")
   if config.num_train_steps <= 0 and config.num_epochs <= 0:
@@ -77,7 +77,8 @@ def check_config(config):
     if config[field] <= 0:
       raise ValueError(f"config.{field} must be positive, got {config[field]}")
   if config.eval_max_disp > 0 and config.eval_max_disp % 4:
-    raise ValueError(f"config.eval_max_disp must be a multiple of 4 (or -1), got {config.eval_max_disp}")
+    raise ValueError(f"config.eval_max_disp must be a multiple of 4 (or -1), got "
+                     f"{config.eval_max_disp}")
   if config.eval_aggregate not in eval_lib.AGGREGATES:
     raise ValueError(f"config.eval_aggregate must be one of {eval_lib.AGGREGATES}, got "
                      f"{config.eval_aggregate!r}")
@@ -399,7 +400,8 @@ def train_and_evaluate(config, workdir):
   # XLA:CPU compiles the threefry bits of ~400 initialisers for minutes; RngBitGenerator keys
   # compile several times faster (the key only seeds the initialisation).
   rng = jax.random.key(config.seed, impl="rbg")
-  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=config.keep_checkpoints)
+  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"),
+                                  keep=config.keep_checkpoints)
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   if ckpt.latest_step() is not None:
     replicated = sharding.replicated(mesh)
@@ -448,7 +450,8 @@ def train_and_evaluate(config, workdir):
         history = jax.device_get(pending)
         _check_finite(history, step, ckpt.directory, last_saved)
         if log_now:
-          record = {"step": step, **{k: float(np.mean([m[k] for m in history])) for k in history[0]}}
+          record = {"step": step}
+          record.update({k: float(np.mean([m[k] for m in history])) for k in history[0]})
           record["steps_per_sec"] = len(history) / (time.time() - tick)
           if is_chief:
             _append_jsonl(metrics_path, record)

@@ -60,8 +60,8 @@ def colorize_error(prediction, gt, valid=None, abs_thresh=3.0, rel_thresh=0.05):
   prediction = np.asarray(prediction, np.float32)
   gt = np.asarray(gt, np.float32)
   if prediction.shape != gt.shape or prediction.ndim != 2:
-    raise ValueError(f"colorize_error expects two (H, W) arrays of one shape, got {prediction.shape} "
-                     f"and {gt.shape}")
+    raise ValueError(f"colorize_error expects two (H, W) arrays of one shape, got "
+                     f"{prediction.shape} and {gt.shape}")
   valid = np.isfinite(gt) & (gt > 0) if valid is None else np.asarray(valid, bool)
   with np.errstate(invalid="ignore"):
     error = np.abs(prediction - gt) / np.maximum(abs_thresh, rel_thresh * np.abs(gt))

@@ -80,8 +80,8 @@ def test_load_variables_of_a_missing_path_is_a_clear_error(tmp_path):
 def test_restored_iterator_yields_the_batch_the_original_would_have(tmp_path):
   dataset = synthetic.SyntheticDataset(seed=0, length=5, height=48, width=64, max_disp=16)
   make = lambda: pipeline.make_train_iterator(
-      dataset, batch_size=2, crop_size=(32, 48), seed=7, augment=transforms.default_augment_config(),
-      num_workers=0, max_disp=16)
+      dataset, batch_size=2, crop_size=(32, 48), seed=7,
+      augment=transforms.default_augment_config(), num_workers=0, max_disp=16)
   original = make()
   for _ in range(3):  # past the end of the first epoch (2 batches of 2 out of 5)
     next(original)

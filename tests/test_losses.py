@@ -16,7 +16,8 @@ def test_smooth_l1_matches_the_piecewise_formula():
 def test_loss_mask_keeps_valid_pixels_strictly_inside_the_range():
   gt = np.array([[0.0, 0.5, 191.9, 192.0, 10.0]])
   valid = np.array([[True, True, True, True, False]])
-  np.testing.assert_array_equal(losses.loss_mask(gt, valid, 192), [[False, True, True, False, False]])
+  np.testing.assert_array_equal(losses.loss_mask(gt, valid, 192),
+                                [[False, True, True, False, False]])
 
 
 def test_disparity_loss_weights_the_masked_means_of_each_head():

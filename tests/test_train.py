@@ -69,7 +69,8 @@ def test_loss_goes_down_and_everything_is_logged(reference_run):
   last = records[-2]["loss"] + records[-1]["loss"]
   assert last < 0.8 * first, [r["loss"] for r in records]
   assert int(state.step) == NUM_STEPS
-  assert sorted(int(n) for n in os.listdir(os.path.join(workdir, "checkpoints")) if n.isdigit()) == [2, 4]
+  saved = os.listdir(os.path.join(workdir, "checkpoints"))
+  assert sorted(int(n) for n in saved if n.isdigit()) == [2, 4]
   (evaluation,) = _records(workdir, "eval_metrics.jsonl")
   assert evaluation["step"] == NUM_STEPS and np.isfinite(evaluation["epe"])
   events = os.listdir(os.path.join(workdir, "tensorboard"))
@@ -181,7 +182,8 @@ for devices in (jax.devices()[:1], jax.devices()):
   mesh = sharding.make_mesh(devices)
   loss_fn = jax.jit(lambda variables, batch: train_lib.compute_loss(
       variables["params"], variables["batch_stats"], batch, model=model, max_disp=16,
-      loss_weights=(0.4, 1.2))[0], in_shardings=(sharding.replicated(mesh), sharding.batch_sharding(mesh)))
+      loss_weights=(0.4, 1.2))[0],
+      in_shardings=(sharding.replicated(mesh), sharding.batch_sharding(mesh)))
   losses.append(float(loss_fn(variables, sharding.shard_batch(batch, mesh))))
 print("LOSSES", *losses)
 """

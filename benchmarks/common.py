@@ -20,8 +20,6 @@ import numpy as np
 
 from srh_jax.models import aggregation
 from srh_jax.models import cost
-from srh_jax.models import features
-from srh_jax.models import regression
 from srh_jax.models import srhnet
 
 # Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.
@@ -121,7 +119,12 @@ def flops_of(fn, *args):
 
   XLA counts the body of a while loop (a scan) once, whatever its trip count.
   """
-  analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+  return compiled_flops(jax.jit(fn).lower(*args).compile())
+
+
+def compiled_flops(compiled):
+  """FLOPs of a compiled function from XLA's cost analysis (scan bodies counted once)."""
+  analysis = compiled.cost_analysis()
   if isinstance(analysis, (list, tuple)):
     analysis = analysis[0]
   return float(analysis.get("flops", 0.0))
@@ -132,17 +135,20 @@ def step_module(model):
       model.aggregation](model.dtype)
 
 
-def pass_flops(model, mode, batch, height, width, variables):
+def pass_flops(model, mode, batch, height, width, variables, compiled=None):
   """FLOPs of one pass, counting every disparity step of the recurrent sweep.
 
   The whole pass is compiled once; since XLA counts a scan body once, (steps - 1)
   times the FLOPs of one step compiled on its own are added: for evaluation one
   forward step; for training the step's forward plus backward (jax.vjp), plus one
   more forward where the step is rematerialised (remat "step"). Returns None for
-  remat "nested" (two nested loops) only.
+  remat "nested" (two nested loops) only. `compiled`, the pass already compiled, saves
+  compiling it again.
   """
-  fn, args = pass_args(model, mode, batch, height, width, variables)
-  total = flops_of(fn, *args)
+  if compiled is None:
+    fn, args = pass_args(model, mode, batch, height, width, variables)
+    compiled = jax.jit(fn).lower(*args).compile()
+  total = compiled_flops(compiled)
   if model.aggregation == "cnn3d":
     return total
   if mode == "train" and model.remat == "nested":
@@ -170,19 +176,6 @@ def pass_flops(model, mode, batch, height, width, variables):
   if model.remat == "step":
     body += flops_of(one_step, params, state, f, padded)
   return total + (steps - 1) * body
-
-
-def feature_flops(batch, height, width, dtype="float32"):
-  """FLOPs of the feature extractor on both views (for the per-stage table)."""
-  extractor = features.FeatureExtractor(DTYPES[dtype])
-  image = jnp.zeros((2 * batch, height, width, 3), jnp.float32)
-  variables = jax.jit(extractor.init)(jax.random.key(0), image)
-  return flops_of(lambda v, x: extractor.apply(v, x), variables, image)
-
-
-def regression_flops(batch, height, width, max_disp, mode):
-  costs = jnp.zeros((batch, max_disp // 4 + 1, height // 4, width // 4), jnp.float32)
-  return flops_of(lambda c: regression.regress(c, max_disp, height, width, mode), costs)
 
 
 def peak_rss_bytes():

@@ -104,6 +104,24 @@ def _load():
     return [float(v) for v in f.read().split()[:3]]
 
 
+def _load_records(path):
+  if not os.path.exists(path):
+    return {}
+  with open(path) as f:
+    return {_key(r): r for r in json.load(f)["records"]}
+
+
+def _save(path, record, machine):
+  """Adds `record` to the results file, re-read first so that concurrent runs add up."""
+  records = _load_records(path)
+  records[_key(record)] = record
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  with open(path + ".tmp", "w") as f:
+    json.dump({"machine": machine, "records": list(records.values())}, f, indent=1)
+  os.replace(path + ".tmp", path)
+  return records
+
+
 def _key(record):
   return tuple(record.get(k) for k in KEY_FIELDS)
 
@@ -200,10 +218,7 @@ def main():
     worker(json.loads(args.worker), args.limit_gib, args.rss)
     return
 
-  records = {}
-  if os.path.exists(args.results):
-    with open(args.results) as f:
-      records = {_key(r): r for r in json.load(f)["records"]}
+  records = _load_records(args.results)
   if not args.report_only:
     for agg in args.aggregations:
       for mode in args.modes:
@@ -216,12 +231,8 @@ def main():
                         "batch": args.batch, "xla_flags": args.xla_flags}
               record = measure(config, args)
               record["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-              records[_key(record)] = record
               print(markdown([record]).splitlines()[-1], flush=True)
-              os.makedirs(os.path.dirname(args.results), exist_ok=True)
-              with open(args.results, "w") as f:
-                json.dump({"machine": common.machine(), "records": list(records.values())}, f,
-                          indent=1)
+              records = _save(args.results, record, common.machine())
   table = markdown(list(records.values()))
   with open(args.table, "w") as f:
     f.write(table)

@@ -110,6 +110,19 @@ def main():
     rates[dtype] = matmul_rate(common.DTYPES[dtype], args.matmul_size, args.runs)
     print(f"dense matmul {dtype}: {rates[dtype] / 1e9:.0f} GFLOP/s (load "
           f"{common.load_average()[0]:.1f})", flush=True)
+  result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
+                                                               time.gmtime()),
+            "xla_flags": args.xla_flags, "matmul_gflops": {k: v / 1e9 for k, v in rates.items()},
+            "rows": rows, "stages": stages}
+
+  def save():
+    # After every configuration, so that a run cut short keeps what it measured.
+    os.makedirs(os.path.dirname(args.results) or ".", exist_ok=True)
+    with open(args.results, "w") as f:
+      json.dump(result, f, indent=1)
+    with open(args.table, "w") as f:
+      f.write(markdown(result))
+
   for agg in args.aggregations.split(","):
     for dtype in args.dtypes.split(","):
       model = common.make_model(agg, args.max_disp, args.regression, args.remat, dtype)
@@ -120,7 +133,8 @@ def main():
           start = time.perf_counter()
           compiled = jax.jit(fn).lower(*fargs).compile()
           compile_s = time.perf_counter() - start
-          flops = common.pass_flops(model, mode, args.batch, height, width, variables)
+          flops = common.pass_flops(model, mode, args.batch, height, width, variables,
+                                   compiled)
           load = common.load_average()[0]
           wall, cpu = timed(compiled, fargs, args.warmup, args.runs)
           row = {"aggregation": agg, "dtype": dtype, "mode": mode, "size": f"{height}x{width}",
@@ -146,15 +160,7 @@ def main():
                     f"{stage['wall_s']:7.3f} s wall  {stage['cpu_s']:7.3f} s CPU  "
                     f"{stage['gflop'] / stage['wall_s']:6.1f} GFLOP/s  load {stage['load']:.1f}",
                     flush=True)
-  result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
-                                                               time.gmtime()),
-            "xla_flags": args.xla_flags, "matmul_gflops": {k: v / 1e9 for k, v in rates.items()},
-            "rows": rows, "stages": stages}
-  os.makedirs(os.path.dirname(args.results), exist_ok=True)
-  with open(args.results, "w") as f:
-    json.dump(result, f, indent=1)
-  with open(args.table, "w") as f:
-    f.write(markdown(result))
+          save()
   print(markdown(result))
 
 

@@ -148,7 +148,14 @@ def markdown(records):
   return "\n".join(lines) + "\n"
 
 
-def plot(records, path_size, path_disp, plot_max_disp, plot_size):
+# The authors' PyTorch release on a 2-core machine of this kind (random weights, float32),
+# as quoted in issue 5: peak RSS in GB of evaluation (max_disp 192) by image size, and of a
+# training step at 256x512. Reference figures, not measured here.
+RELEASE_EVAL_RSS_GB = {"256x512": 0.70, "384x1248": 1.85}
+RELEASE_TRAIN_RSS_GB = {"256x512": 5.45}
+
+
+def plot(records, path_size, path_disp, plot_max_disp, plot_size, plot_train_size):
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
@@ -165,6 +172,12 @@ def plot(records, path_size, path_disp, plot_max_disp, plot_size):
     for label, points in sorted(groups.items()):
       points.sort()
       ax.plot([p[0] for p in points], [p[1] for p in points], "o-", label=label)
+    reference = RELEASE_EVAL_RSS_GB if mode == "eval" else RELEASE_TRAIN_RSS_GB
+    if metric == "rss" and xkey is pixels and plot_max_disp == 192:
+      points = sorted((pixels({"size": k}), v * 1e9 / 2 ** 30) for k, v in reference.items())
+      ax.plot([p[0] for p in points], [p[1] for p in points], "k*--", markersize=10,
+              label="PyTorch release (reference figures)")
+      groups["release"] = points
     ax.set_title(f"{mode}: {'XLA temp + args + outputs' if metric == 'xla' else 'peak RSS'}")
     ax.set_ylabel("GiB")
     ax.grid(alpha=0.3)
@@ -175,8 +188,9 @@ def plot(records, path_size, path_disp, plot_max_disp, plot_size):
   for path, select, xkey, xlabel in (
       (path_size, lambda r: r["max_disp"] == plot_max_disp, pixels,
        f"megapixels (max_disp {plot_max_disp})"),
-      (path_disp, lambda r: r["size"] == plot_size, lambda r: r["max_disp"],
-       f"max_disp (image {plot_size})")):
+      (path_disp, lambda r: r["size"] == (plot_size if r["mode"] == "eval" else plot_train_size),
+       lambda r: r["max_disp"],
+       f"max_disp (evaluation {plot_size}, training {plot_train_size})")):
     fig, axes = plt.subplots(2, 2, figsize=(11, 8))
     for row, mode in enumerate(("eval", "train")):
       for col, metric in enumerate(("xla", "rss")):
@@ -210,6 +224,7 @@ def main():
   parser.add_argument("--plot_disp_path", default="docs/memory_vs_max_disp.png")
   parser.add_argument("--plot_max_disp", type=int, default=192)
   parser.add_argument("--plot_size", default="384x1248")
+  parser.add_argument("--plot_train_size", default="256x512")
   parser.add_argument("--report_only", action="store_true",
                       help="only render the table and plots from the results file")
   parser.add_argument("--worker", help=argparse.SUPPRESS)
@@ -238,7 +253,7 @@ def main():
     f.write(table)
   print(table)
   plot(list(records.values()), args.plot_size_path, args.plot_disp_path, args.plot_max_disp,
-       args.plot_size)
+       args.plot_size, args.plot_train_size)
 
 
 if __name__ == "__main__":

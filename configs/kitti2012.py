@@ -1,4 +1,4 @@
-"""KITTI 2012 fine-tuning from a Scene Flow checkpoint: 800 epochs, lr 1e-3, 1e-4 after epoch 400.
+"""KITTI 2012 fine-tuning from a Scene Flow checkpoint: the KITTI 2015 recipe on KITTI 2012.
 
   python train.py --config=configs/kitti2012.py --workdir=runs/kitti2012 \
       --config.data.root=/data/kitti2012 --config.init_checkpoint=runs/sceneflow/checkpoints
@@ -7,25 +7,11 @@ Trains on the 180 training pairs outside the 14-image validation split of DATA.m
 on those 14 (D1 pooled over pixels, the KITTI convention).
 """
 
-from configs import default
+from configs import kitti2015
 
 
 def get_config():
   """Returns the KITTI 2012 fine-tuning ConfigDict."""
-  config = default.get_config()
+  config = kitti2015.get_config()
   config.data.name = "kitti2012"
-  config.train_split = "train"
-  config.eval_split = "val"
-  config.crop_size = (256, 576)
-  config.batch_size = 3
-  config.max_disp = 192
-  config.num_epochs = 800
-  config.learning_rate = 1e-3
-  config.lr_drop_epochs = (400,)
-  config.lr_drop_factor = 0.1
-  config.loss_weights = (0.4, 1.2)
-  config.init_checkpoint = ""  # set to the Scene Flow run's checkpoints folder
-  config.eval_every_steps = 6000
-  config.num_eval_images = -1
-  config.checkpoint_every_steps = 6000
   return config

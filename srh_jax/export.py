@@ -19,15 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from srh_jax import inference
+from srh_jax.data import transforms
 from srh_jax.models import srhnet
-
-
-def _standardize(image):
-  """`transforms.standardize` in jax.numpy: (B, H, W, 3) -> zero mean, unit std per channel."""
-  image = image.astype(jnp.float32)
-  mean = image.mean(axis=(1, 2), keepdims=True)
-  std = image.std(axis=(1, 2), keepdims=True)
-  return (image - mean) / jnp.maximum(std, 1e-6)
 
 
 def evaluation_function(variables, height, width, max_disp, **model_options):
@@ -48,8 +41,8 @@ def evaluation_function(variables, height, width, max_disp, **model_options):
   pad = ((0, 0), (padded_h - height, 0), (padded_w - width, 0), (0, 0))
 
   def fn(left, right):
-    left = jnp.pad(_standardize(left), pad)
-    right = jnp.pad(_standardize(right), pad)
+    left = jnp.pad(transforms.standardize(left, jnp), pad)
+    right = jnp.pad(transforms.standardize(right, jnp), pad)
     return model.apply(variables, left, right)[:, padded_h - height:, padded_w - width:]
 
   return fn

@@ -5,19 +5,20 @@ import ml_collections
 import numpy as np
 
 
-def standardize(image):
+def standardize(image, xp=np):
   """Standardises each image per channel with its own mean and std, as the release does.
 
   Args:
     image: (..., H, W, C) array of any real dtype (uint8 images included).
+    xp: the array module, numpy on the host or jax.numpy inside a traced function.
 
   Returns:
     float32 array of the same shape, zero mean and unit std over (H, W) per channel.
   """
-  image = np.asarray(image, np.float32)
+  image = xp.asarray(image, xp.float32)
   mean = image.mean(axis=(-3, -2), keepdims=True)
   std = image.std(axis=(-3, -2), keepdims=True)
-  return (image - mean) / np.maximum(std, 1e-6)
+  return (image - mean) / xp.maximum(std, 1e-6)
 
 
 # Training augmentations. Each takes an explicit np.random.Generator, so a pipeline that seeds one

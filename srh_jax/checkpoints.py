@@ -122,6 +122,17 @@ def _resolve(path):
   return path, max(steps)
 
 
+def load_config(path):
+  """The config saved with a training checkpoint, as a plain dict.
+
+  Args:
+    path: a run's workdir, its checkpoints folder, or one step's folder.
+  """
+  directory, step = _resolve(path)
+  with ocp.CheckpointManager(directory) as manager:
+    return manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+
+
 def load_variables(path):
   """The model variables of a training checkpoint, on the default device.
 

@@ -172,10 +172,7 @@ def load_variables(path):
 
 def _training_model_config(path):
   """The `MODEL_FIELDS` recorded in a training checkpoint's config item."""
-  # pylint: disable-next=protected-access
-  directory, step = checkpoints._resolve(path)
-  with ocp.CheckpointManager(directory) as manager:
-    config = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+  config = checkpoints.load_config(path)
   model_config = {}
   if "max_disp" in config:
     model_config["max_disp"] = config["max_disp"]

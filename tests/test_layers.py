@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from srh_jax.models import convgru
 from srh_jax.models import cost
@@ -26,6 +27,35 @@ def _group_norm(x, groups, scale, bias, eps=1e-5):
   mean = g.mean(axis=(0, 1, 3), keepdims=True)
   var = g.var(axis=(0, 1, 3), keepdims=True)
   return ((g - mean) / np.sqrt(var + eps)).reshape(h, w, c) * scale + bias
+
+
+@pytest.mark.parametrize("k,stride,padding,dilation,size", [
+    (3, 1, 1, 1, 6), (3, 2, 1, 1, 7), (3, 2, 1, 1, 8), (3, 1, 2, 2, 7), (1, 1, 0, 1, 5),
+    (5, 3, 2, 1, 8)])
+def test_conv_gradients_match_numpy_definition(k, stride, padding, dilation, size):
+  # y[b, p, q, o] = sum x_pad[b, p s + ky d, q s + kx d, i] w[ky, kx, i, o]. For a cotangent
+  # g: dw[ky, kx] = sum_b,p,q x_pad[..] (x) g[b, p, q] and dx_pad[..] += w[ky, kx] g[b, p, q].
+  rng = np.random.default_rng(k + stride + size)
+  x = rng.normal(size=(2, size, size + 1, 3))
+  w = rng.normal(size=(k, k, 3, 4))
+  y, vjp = jax.vjp(lambda a, b: layers.conv(a, b, stride, padding, dilation),
+                   jnp.asarray(x, jnp.float32), jnp.asarray(w, jnp.float32))
+  g = rng.normal(size=y.shape)
+  dx, dw = vjp(jnp.asarray(g, jnp.float32))
+  xp = np.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+  want_y, want_dw, want_dxp = np.zeros(y.shape), np.zeros(w.shape), np.zeros(xp.shape)
+  for p in range(y.shape[1]):
+    for q in range(y.shape[2]):
+      for ky in range(k):
+        for kx in range(k):
+          r, c = p * stride + ky * dilation, q * stride + kx * dilation
+          want_y[:, p, q] += xp[:, r, c] @ w[ky, kx]
+          want_dw[ky, kx] += xp[:, r, c].T @ g[:, p, q]
+          want_dxp[:, r, c] += g[:, p, q] @ w[ky, kx].T
+  want_dx = want_dxp[:, padding:padding + size, padding:padding + size + 1]
+  np.testing.assert_allclose(y, want_y, atol=1e-4)
+  np.testing.assert_allclose(dw, want_dw, atol=1e-4)
+  np.testing.assert_allclose(dx, want_dx, atol=1e-4)
 
 
 def test_conv_transpose_matches_scatter_add_definition():

@@ -5,6 +5,7 @@ gain), convolution biases uniform(+-1/sqrt(fan_in)), transposed convolutions
 Kaiming-uniform with a = sqrt(5) (PyTorch's default), norm scales 1 and offsets 0.
 """
 
+import functools
 import math
 from typing import Any, Sequence
 
@@ -25,6 +26,74 @@ def _fan_in_bias_init(fan_in):
   return init
 
 
+def _channels_last(nd):
+  """Dimension numbers of a channels-last input, (*K, Cin, Cout) kernel and output."""
+  spatial = "DHW"[-nd:]
+  return (f"N{spatial}C", f"{spatial}IO", f"N{spatial}C")
+
+
+def _conv(x, kernel, stride, padding, dilation):
+  nd = kernel.ndim - 2
+  return jax.lax.conv_general_dilated(
+      x, kernel, window_strides=(stride,) * nd, padding=[(padding, padding)] * nd,
+      rhs_dilation=(dilation,) * nd, dimension_numbers=_channels_last(nd))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def conv(x, kernel, stride=1, padding=1, dilation=1):
+  """Convolution whose gradients are themselves plain channels-last convolutions.
+
+  The same function as `jax.lax.conv_general_dilated`. JAX differentiates a convolution
+  into convolutions with permuted dimension numbers, which XLA's CPU backend rewrites into
+  its fast library form only outside loops: inside the disparity scan's backward pass they
+  fall back to a generic loop nest and the training step runs about 15x slower. Here the
+  backward pass transposes the operands itself, so both gradients are convolutions in the
+  forward's layout wherever they run.
+
+  Args:
+    x: (B, *S, Cin).
+    kernel: (*K, Cin, Cout).
+    stride, padding, dilation: PyTorch's integers, the same for every spatial dim.
+
+  Returns:
+    (B, *O, Cout) with O = (S + 2 padding - dilation (K - 1) - 1) // stride + 1.
+  """
+  return _conv(x, kernel, stride, padding, dilation)
+
+
+def _conv_fwd(x, kernel, stride, padding, dilation):
+  return _conv(x, kernel, stride, padding, dilation), (x, kernel)
+
+
+def _conv_bwd(stride, padding, dilation, residuals, grad):
+  x, kernel = residuals
+  nd = kernel.ndim - 2
+  ks, size, out = kernel.shape[:nd], x.shape[1:-1], grad.shape[1:-1]
+  # Input rows the forward never reached (the stride's remainder) get no gradient.
+  rest = [n + 2 * padding - dilation * (k - 1) - 1 - (o - 1) * stride
+          for n, k, o in zip(size, ks, out)]
+  # d/dx: the stride-dilated gradient convolved with the flipped, in/out-swapped kernel.
+  flipped = jnp.swapaxes(jnp.flip(kernel, tuple(range(nd))), -1, -2)
+  lo = [dilation * (k - 1) - padding for k in ks]
+  dx = jax.lax.conv_general_dilated(
+      grad, flipped, window_strides=(1,) * nd, padding=[(l, l + r) for l, r in zip(lo, rest)],
+      lhs_dilation=(stride,) * nd, rhs_dilation=(dilation,) * nd,
+      dimension_numbers=_channels_last(nd))
+  # d/dkernel[k, i, o] = sum over batch and positions p of x[p stride + k dilation, i] g[p, o]:
+  # a convolution of x with Cin as its batch and B as its channels by the gradient as kernel.
+  last = nd + 1
+  x_t = jnp.moveaxis(x, (0, last), (last, 0))           # (Cin, *S, B)
+  g_t = jnp.moveaxis(grad, 0, nd)                       # (*O, B, Cout)
+  dk = jax.lax.conv_general_dilated(
+      x_t, g_t, window_strides=(dilation,) * nd,
+      padding=[(padding, padding - r) for r in rest], rhs_dilation=(stride,) * nd,
+      dimension_numbers=_channels_last(nd))    # (Cin, *K, Cout)
+  return dx, jnp.moveaxis(dk, 0, nd)
+
+
+conv.defvjp(_conv_fwd, _conv_bwd)
+
+
 class Conv(nn.Module):
   """N-d convolution with PyTorch's (kernel, stride, padding, dilation) semantics.
 
@@ -43,11 +112,8 @@ class Conv(nn.Module):
     ks = tuple(self.kernel_size)
     nd = len(ks)
     kernel = self.param("kernel", conv_kernel_init, ks + (x.shape[-1], self.features))
-    spatial = "DHW"[-nd:]
-    y = jax.lax.conv_general_dilated(
-        x.astype(self.dtype), kernel.astype(self.dtype), window_strides=(self.strides,) * nd,
-        padding=[(self.padding, self.padding)] * nd, rhs_dilation=(self.dilation,) * nd,
-        dimension_numbers=(f"N{spatial}C", f"{spatial}IO", f"N{spatial}C"))
+    y = conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding,
+             self.dilation)
     if self.use_bias:
       bias = self.param("bias", _fan_in_bias_init(x.shape[-1] * math.prod(ks)), (self.features,))
       y = y + bias.astype(self.dtype)
@@ -73,11 +139,9 @@ def conv_transpose(x, kernel, stride, padding, output_padding=0):
   # spatially flipped kernel, padded by k - 1 - padding on each side.
   flipped = jnp.flip(kernel, axis=tuple(range(nd)))
   pads = [(k - 1 - padding, k - 1 - padding + output_padding) for k in ks]
-  spatial = "DHW"[-nd:]
   return jax.lax.conv_general_dilated(
       x, flipped.astype(x.dtype), window_strides=(1,) * nd, padding=pads,
-      lhs_dilation=(stride,) * nd,
-      dimension_numbers=(f"N{spatial}C", f"{spatial}IO", f"N{spatial}C"))
+      lhs_dilation=(stride,) * nd, dimension_numbers=_channels_last(nd))
 
 
 # Output row 2m takes input rows m - 1 and m through kernel rows 3 and 1; row 2m + 1

@@ -99,7 +99,7 @@ def test_cost_map_matches_numpy_construction():
   fl = rng.normal(size=(2, 3, 7, 4)).astype(np.float32)
   fr = rng.normal(size=(2, 3, 7, 4)).astype(np.float32)
   padded = cost.pad_right_features(jnp.asarray(fr), 9)
-  for i in (0, 1, 3, 6, 8):
+  for i in (0, 1, 3, 6, 7, 8):  # 7 and 8: shifts past the width (padding is min(9, 7))
     expected = np.zeros((2, 3, 7, 8), np.float32)
     for x in range(i, 7):
       expected[:, :, x, :4] = fl[:, :, x]

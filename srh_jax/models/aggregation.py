@@ -96,7 +96,7 @@ class StackedGRUStep(nn.Module):
     return tuple(new_state), (Head(self.dtype, name="head")(x),)
 
 
-def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train):
+def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train, fold=None):
   """Runs `model.aggregator` (a step module) over disparities 0 .. num_steps - 1.
 
   Args:
@@ -107,9 +107,12 @@ def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train):
       (scan over chunks of about sqrt(num_steps) steps, each chunk rematerialised, so
       only chunk-boundary states and one chunk's step states are stored).
     train: whether the training outputs are wanted.
+    fold: for evaluation, a `regression.StreamingFold`: the last head's cost map of each
+      step is folded into it as it is produced (nothing is stacked; remat is moot).
 
   Returns:
-    Tuple of (B, num_steps, h, w) cost stacks, one per output head.
+    Tuple of (B, num_steps, h, w) cost stacks, one per output head; with `fold`, the
+    (B, H, W) disparity.
   """
   padded = cost.pad_right_features(f_right, num_steps)
   state = model.aggregator.initial_state(f_left)
@@ -121,6 +124,15 @@ def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train):
   def step(mdl, carry, i, fl, fr):
     return mdl.aggregator(carry, cost.cost_map(fl, fr, i), train)
 
+  if fold is not None:
+    def fold_step(mdl, carry, i, fl, fr):
+      state, folded = carry
+      state, outs = step(mdl, state, i, fl, fr)
+      return (state, fold.update(folded, outs[-1].astype(jnp.float32), i)), None
+
+    (_, folded), _ = scan(fold_step)(model, (state, fold.init(f_left.shape[0])),
+                                     jnp.arange(num_steps), f_left, padded)
+    return fold.result(folded)
   if remat == "nested":
     chunk = max(1, round(math.sqrt(num_steps)))
     num_chunks = -(-num_steps // chunk)

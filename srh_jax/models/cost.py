@@ -10,8 +10,13 @@ import jax.numpy as jnp
 
 
 def pad_right_features(f_right, num_steps):
-  """Zero-pads (B, h, w, C) right features on the left by num_steps columns for shifting."""
-  return jnp.pad(f_right, ((0, 0), (0, 0), (num_steps, 0), (0, 0)))
+  """Zero-pads (B, h, w, C) right features on the left for shifting by 0 .. num_steps - 1.
+
+  By min(num_steps, w) columns: a shift of w or more leaves nothing, and `cost_map`
+  then slices the w zero columns at the start.
+  """
+  pad = min(num_steps, f_right.shape[2])
+  return jnp.pad(f_right, ((0, 0), (0, 0), (pad, 0), (0, 0)))
 
 
 def cost_map(f_left, f_right_padded, i):
@@ -19,7 +24,7 @@ def cost_map(f_left, f_right_padded, i):
 
   Args:
     f_left: (B, h, w, C) left features.
-    f_right_padded: (B, h, w + P, C) right features from `pad_right_features`, P > i.
+    f_right_padded: (B, h, w + P, C) right features from `pad_right_features`.
     i: disparity index at 1/4 scale.
 
   Returns:
@@ -27,7 +32,9 @@ def cost_map(f_left, f_right_padded, i):
   """
   b, h, w, c = f_left.shape
   pad = f_right_padded.shape[2] - w
-  shifted = jax.lax.dynamic_slice(f_right_padded, (0, 0, pad - i, 0), (b, h, w, c))
+  # Clipped at 0 explicitly: dynamic_slice would count a negative start from the end.
+  start = jnp.maximum(pad - i, 0)
+  shifted = jax.lax.dynamic_slice(f_right_padded, (0, 0, start, 0), (b, h, w, c))
   keep = (jnp.arange(w) >= i)[None, None, :, None]
   return jnp.concatenate([jnp.where(keep, f_left, 0), shifted], axis=-1)
 

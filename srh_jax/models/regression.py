@@ -10,7 +10,8 @@ running sum of exp, running sum of k * exp) never holds more than a few planes.
 
 The streaming form resizes each low-resolution plane once, by gathering the two
 neighbouring samples and blending them (what the separable linear kernel reduces to
-when upsampling).
+when upsampling). `StreamingFold` takes the planes one at a time, so that evaluation
+can fold each cost map into the softmax as the recurrent sweep produces it.
 """
 
 import jax
@@ -76,41 +77,65 @@ def _interval_taps(n, num_out):
   return ks, ws, valid
 
 
+class StreamingFold:
+  """The online soft-argmin of "streaming", fed one low-resolution plane at a time.
+
+  `update(carry, plane, i)` takes plane i (i = 0 .. n - 1, in order), resizes it once,
+  and folds the output planes between planes i - 1 and i into the running max, sum of
+  exp and sum of k * exp; `result(carry)` is the disparity. `streaming` scans it over a
+  stacked volume; the recurrent sweep feeds it each cost map as it is produced, so the
+  (B, n, h, w) stack never exists either.
+  """
+
+  def __init__(self, num_planes, max_disp, height, width):
+    if num_planes < 2:
+      raise ValueError(f"StreamingFold needs at least 2 planes, got {num_planes}")
+    self.height, self.width = height, width
+    self.ks, self.ws, self.valid = _interval_taps(num_planes, max_disp + 1)
+
+  def init(self, batch, dtype=jnp.float32):
+    # A finite start keeps the gradient of exp(run_max - new_max) free of inf * 0.
+    full = lambda v: jnp.full((batch, self.height, self.width), v, dtype)
+    return full(-1e30), full(0), full(0), full(0)
+
+  def update(self, carry, plane, i):
+    """Folds (B, h, w) plane i; at i = 0 it is only stored as the next interval's low end."""
+    run_max, run_sum, run_dot, low = carry
+    high = _resize_plane(plane, self.height, self.width)
+    j = jnp.maximum(i - 1, 0)
+    k = jnp.asarray(self.ks, plane.dtype)[j]
+    w = jnp.asarray(self.ws, plane.dtype)[j]
+    ok = jnp.asarray(self.valid)[j] & (i > 0)
+    for slot in range(self.ks.shape[1]):
+      # Unused slots change nothing; the inner where keeps their exp (and its gradient) finite.
+      value = jnp.where(ok[slot], -((1 - w[slot]) * low + w[slot] * high), run_max)
+      new_max = jnp.maximum(run_max, value)
+      scale = jnp.exp(run_max - new_max)
+      e = jnp.where(ok[slot], jnp.exp(value - new_max), 0)
+      run_max, run_sum, run_dot = new_max, run_sum * scale + e, run_dot * scale + k[slot] * e
+    return run_max, run_sum, run_dot, high
+
+  @staticmethod
+  def result(carry):
+    _, run_sum, run_dot, _ = carry
+    return run_dot / run_sum
+
+
 def streaming(costs, max_disp, height, width):
   """(B, n, h, w) costs -> (B, H, W) disparity, equal to `volume`, in O(H * W) memory.
 
-  A scan over the n - 1 low-resolution intervals resizes each low-resolution plane
-  once (carrying the previous one) and folds the few output planes between two
-  neighbouring planes into the online softmax.
+  A scan of `StreamingFold` over the n low-resolution planes.
   """
   b, n = costs.shape[:2]
   if n < 2:
     return volume(costs, max_disp, height, width)
-  ks, ws, valid = _interval_taps(n, max_disp + 1)
-  planes = jnp.moveaxis(costs, 1, 0)
-
-  def body(carry, tap):
-    run_max, run_sum, run_dot, low = carry
-    hi_plane, k, w, ok = tap
-    high = _resize_plane(hi_plane, height, width)
-    for slot in range(ks.shape[1]):
-      # Unused slots change nothing; the inner where keeps their exp (and its gradient) finite.
-      plane = jnp.where(ok[slot], -((1 - w[slot]) * low + w[slot] * high), run_max)
-      new_max = jnp.maximum(run_max, plane)
-      scale = jnp.exp(run_max - new_max)
-      e = jnp.where(ok[slot], jnp.exp(plane - new_max), 0)
-      run_max, run_sum, run_dot = new_max, run_sum * scale + e, run_dot * scale + k[slot] * e
-    return (run_max, run_sum, run_dot, high), None
-
-  # A finite start keeps the gradient of exp(run_max - new_max) free of inf * 0.
-  init = (jnp.full((b, height, width), -1e30, costs.dtype),
-          jnp.zeros((b, height, width), costs.dtype), jnp.zeros((b, height, width), costs.dtype),
-          _resize_plane(planes[0], height, width))
-  taps = (planes[1:], jnp.asarray(ks, costs.dtype), jnp.asarray(ws), jnp.asarray(valid))
-  # Rematerialising each interval keeps the backward pass at the four carried planes
-  # per interval instead of every intermediate of its unrolled slots.
-  (_, run_sum, run_dot, _), _ = jax.lax.scan(jax.checkpoint(body), init, taps)
-  return run_dot / run_sum
+  fold = StreamingFold(n, max_disp, height, width)
+  body = lambda carry, tap: (fold.update(carry, *tap), None)
+  # Rematerialising each plane's fold keeps the backward pass at the four carried planes
+  # per step instead of every intermediate of its unrolled slots.
+  carry, _ = jax.lax.scan(jax.checkpoint(body), fold.init(b, costs.dtype),
+                          (jnp.moveaxis(costs, 1, 0), jnp.arange(n)))
+  return fold.result(carry)
 
 
 def regress(costs, max_disp, height, width, mode):

@@ -86,6 +86,11 @@ class SRHNet(nn.Module):
     num_steps = self.max_disp // 4 + 1
     if self.aggregation == "cnn3d":
       costs = self.aggregator(f_left, f_right, num_steps, train)
+    elif self.regression == "streaming" and not train:
+      # Each cost map goes into the soft-argmin as the sweep makes it: memory flat in D.
+      fold = regression.StreamingFold(num_steps, self.max_disp, h, w)
+      return aggregation.recurrent_sweep(self, f_left, f_right, num_steps, remat="none",
+                                         train=False, fold=fold)
     else:
       costs = aggregation.recurrent_sweep(self, f_left, f_right, num_steps, remat=self.remat,
                                           train=train)

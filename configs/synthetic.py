@@ -1,16 +1,15 @@
 """The embedded default: procedural synthetic stereo, sized to show learning on a 2-core CPU.
 
-  python train.py --config=configs/synthetic.py --workdir=/tmp/srh_synthetic
+  python train.py --config=configs/synthetic.py --workdir=runs/synthetic
 
 The smallest input the model takes (256x256 crops), batch 1 and D = 32 keep a step as cheap as
-the model allows, which on a 2-core CPU is still tens of seconds (the backward pass dominates).
-Pairs are rendered on the fly (256x320, disparities below 32), every one new, and
-evaluated at full resolution on the synthetic val split; at batch 1 the loss is noisy over the
-first tens of steps. To see the optimisation work within minutes on a CPU, overfit one pair:
-
-  python train.py --config=configs/synthetic.py --workdir=/tmp/srh_overfit \
-      --config.data.synthetic_length=1 --config.data.synthetic_width=256 \
-      --config.num_train_steps=8 --config.log_every_steps=1 --config.num_eval_images=0
+the model allows: about 3 s on a 2-core CPU. Pairs are rendered on the fly (256x320,
+disparities below 32), every one new, and 4 val pairs are evaluated at full resolution every
+100 steps. At batch 1 the per-step loss is noisy; means over 50 steps and the evaluations show
+the learning. Measured on the project's 2-core CPU with --config.eval_every_steps=50 (run for
+200 steps, then resumed to 400; about 30 minutes with other work on the machine): val EPE
+5.65 px at step 50, 5.47 at 200, 4.37 at 350, 2.46 at 400; training EPE, mean over 50 steps,
+5.43 (steps 1-50), 2.95 (151-200), 1.67 (351-400).
 """
 
 from configs import default
@@ -29,11 +28,11 @@ def get_config():
   config.max_disp = 32
   config.crop_size = (256, 256)
   config.batch_size = 1
-  config.num_train_steps = 200
+  config.num_train_steps = 400
   config.learning_rate = 1e-3
   config.log_every_steps = 5
-  config.eval_every_steps = 50
+  config.eval_every_steps = 100
   config.num_eval_images = 4
   config.num_eval_images_to_log = 2
-  config.checkpoint_every_steps = 25
+  config.checkpoint_every_steps = 50
   return config

@@ -1,6 +1,15 @@
 """srh-jax: SRH-Net (Stacked Recurrent Hourglass Network for stereo matching) in JAX/Flax."""
 
-from srh_jax.inference import predict
-from srh_jax.models import SRHNet
+import importlib
 
 __version__ = "0.1.0"
+
+# Imported on first use, so that processes that only need srh_jax.data (grain's loading
+# workers) do not load Flax and the model (grain itself imports JAX): 0.5 s less per worker.
+_LAZY = {"predict": "srh_jax.inference", "SRHNet": "srh_jax.models"}
+
+
+def __getattr__(name):
+  if name in _LAZY:
+    return getattr(importlib.import_module(_LAZY[name]), name)
+  raise AttributeError(f"module 'srh_jax' has no attribute {name!r}")

@@ -7,6 +7,7 @@ import pytest
 
 from srh_jax.models import convgru
 from srh_jax.models import cost
+from srh_jax.models import features
 from srh_jax.models import layers
 
 
@@ -142,3 +143,16 @@ def test_convgru_matches_numpy_formula():
                                p["Conv_ct"]["bias"])))
   expected = u * h0 + (1 - u) * c
   np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_block_mean_matches_avg_pool_definition():
+  # PyTorch's AvgPool2d(k, k): out[i, j] = mean of x[i k:(i + 1) k, j k:(j + 1) k]; rows and
+  # columns past the last whole block are dropped.
+  rng = np.random.default_rng(5)
+  x = rng.normal(size=(2, 19, 13, 3))
+  want = np.zeros((2, 4, 3, 3))
+  for i in range(4):
+    for j in range(3):
+      want[:, i, j] = x[:, 4 * i:4 * i + 4, 4 * j:4 * j + 4].mean(axis=(1, 2))
+  np.testing.assert_allclose(features.block_mean(jnp.asarray(x, jnp.float32), 4), want,
+                             atol=1e-6)

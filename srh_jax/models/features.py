@@ -13,6 +13,19 @@ import jax.numpy as jnp
 from srh_jax.models import layers
 
 
+def block_mean(x, size):
+  """Mean over non-overlapping size x size blocks: PyTorch's AvgPool2d(size, size).
+
+  Rows and columns past the last whole block are dropped, as there. A reshape and a mean,
+  whose gradient is a broadcast: XLA's CPU backend takes 0.7 s of a 256x512 training step for
+  the gradients of the four equivalent `reduce_window` pools.
+  (B, h, w, C) -> (B, h // size, w // size, C).
+  """
+  b, h, w, c = x.shape
+  x = x[:, :h // size * size, :w // size * size]
+  return x.reshape(b, h // size, size, w // size, size, c).mean((2, 4))
+
+
 class ConvBN(nn.Module):
   """Convolution without bias -> BatchNorm (eps 1e-5, PyTorch momentum 0.1), optional ReLU."""
   features: int
@@ -79,7 +92,7 @@ class FeatureExtractor(nn.Module):
     branches = []
     # Concatenation order of the release: pool 8, 16, 32, 64 (branch4 .. branch1).
     for j, size in ((4, 8), (3, 16), (2, 32), (1, 64)):
-      y = nn.avg_pool(skip, (size, size), strides=(size, size))
+      y = block_mean(skip, size)
       y = ConvBN(32, 1, padding=0, dtype=self.dtype, name=f"branch{j}")(y, train)
       branches.append(jax.image.resize(y, (b, h, w, 32), "bilinear").astype(y.dtype))
     x = jnp.concatenate([raw, skip] + branches, axis=-1)

@@ -161,20 +161,22 @@ def pass_flops(model, mode, batch, height, width, variables, compiled=None):
   padded = cost.pad_right_features(f, steps)
   state = step.initial_state(f)
   params = {"params": variables["params"]["aggregator"]}
+  # What the sweep's step reads: the first ConvGRU's cost-map convolutions by parts.
+  inputs, at = aggregation.cost_inputs(step, params["params"], f, padded)
 
-  def one_step(p, s, fl, fr):
-    return step.apply(p, s, cost.cost_map(fl, fr, steps // 2), train)
+  def one_step(p, s, inputs):
+    return step.apply(p, s, at(inputs, steps // 2), train)
 
   if not train:
-    return total + (steps - 1) * flops_of(one_step, params, state, f, padded)
+    return total + (steps - 1) * flops_of(one_step, params, state, inputs)
 
-  def step_vjp(p, s, fl, fr):
-    out, back = jax.vjp(one_step, p, s, fl, fr)
+  def step_vjp(p, s, inputs):
+    out, back = jax.vjp(one_step, p, s, inputs)
     return back(jax.tree.map(jnp.ones_like, out))
 
-  body = flops_of(step_vjp, params, state, f, padded)
+  body = flops_of(step_vjp, params, state, inputs)
   if model.remat == "step":
-    body += flops_of(one_step, params, state, f, padded)
+    body += flops_of(one_step, params, state, inputs)
   return total + (steps - 1) * body
 
 

@@ -49,6 +49,7 @@ def stage_rows(model, height, width, variables, warmup, runs):
   import jax
   import jax.numpy as jnp
   from benchmarks import common
+  from srh_jax.models import aggregation
   from srh_jax.models import cost
   from srh_jax.models import regression
   steps = model.max_disp // 4 + 1
@@ -62,9 +63,10 @@ def stage_rows(model, height, width, variables, warmup, runs):
   if model.aggregation != "cnn3d":
     step = common.step_module(model)
     params = {"params": variables["params"]["aggregator"]}
-    one = lambda p, s, fl, fr: step.apply(p, s, cost.cost_map(fl, fr, steps // 2), False)
+    inputs, at = aggregation.cost_inputs(step, params["params"], f, padded)
+    one = lambda p, s, inputs: step.apply(p, s, at(inputs, steps // 2), False)
     stages.append((f"aggregation step x {steps}", steps, one,
-                   (params, step.initial_state(f), f, padded)))
+                   (params, step.initial_state(f), inputs)))
   stages.append((f"regression ({model.regression})", 1,
                  lambda c: regression.regress(c, model.max_disp, height, width,
                                               model.regression), (costs,)))

@@ -109,6 +109,30 @@ def test_cost_map_matches_numpy_construction():
     np.testing.assert_array_equal(np.asarray(got), expected)
 
 
+def _numpy_cost_map(fl, fr, i):
+  """(H, W, C) views -> (H, W, 2C): [F_L(x), F_R(x - i)] where x >= i, zero elsewhere."""
+  out = np.zeros(fl.shape[:2] + (2 * fl.shape[2],), fl.dtype)
+  for x in range(i, fl.shape[1]):
+    out[:, x] = np.concatenate([fl[:, x], fr[:, x - i]], axis=-1)
+  return out
+
+
+@pytest.mark.parametrize("width,num_steps", [(9, 6), (6, 9), (6, 7)])
+def test_cost_map_convolution_by_parts_matches_direct_convolution(width, num_steps):
+  # Shifts 0 .. num_steps - 1: past the width where num_steps > width.
+  rng = np.random.default_rng(6)
+  fl, fr = (rng.normal(size=(2, 4, width, 3)).astype(np.float32) for _ in range(2))
+  kernel = rng.normal(size=(3, 3, 6, 5)).astype(np.float32)
+  padded = cost.pad_right_features(jnp.asarray(fr), num_steps)
+  parts = cost.conv_parts(jnp.asarray(fl), padded, jnp.asarray(kernel))
+  at = jax.jit(cost.conv_at)
+  for i in range(num_steps):
+    got = np.asarray(at(parts, i))
+    for b in range(2):
+      expected = _conv3x3_same(_numpy_cost_map(fl[b], fr[b], i).astype(np.float64), kernel, 0)
+      np.testing.assert_allclose(got[b], expected, rtol=1e-5, atol=1e-5, err_msg=f"i={i}")
+
+
 def test_cost_volume_stacks_cost_maps():
   rng = np.random.default_rng(3)
   fl = jnp.asarray(rng.normal(size=(1, 2, 5, 3)), jnp.float32)
@@ -143,6 +167,22 @@ def test_convgru_matches_numpy_formula():
                                p["Conv_ct"]["bias"])))
   expected = u * h0 + (1 - u) * c
   np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_convgru_on_input_convolutions_equals_convgru_on_input():
+  # The InputConv path (the cost-map half convolved elsewhere) against the plain cell.
+  rng = np.random.default_rng(7)
+  cx, ch = 6, 8
+  x = jnp.asarray(rng.normal(size=(2, 5, 7, cx)), jnp.float32)
+  h = jnp.asarray(rng.normal(size=(2, 5, 7, ch)), jnp.float32)
+  cell = convgru.ConvGRU(ch)
+  params = cell.init(jax.random.key(1), x, h)["params"]
+  kernel = jnp.concatenate([params["ConvGates"]["kernel"], params["Conv_ct"]["kernel"]], -1)
+  y = layers.conv(x, kernel[:, :, :cx])
+  given = convgru.InputConv(cx, y[..., :2 * ch], y[..., 2 * ch:])
+  np.testing.assert_allclose(np.asarray(cell.apply({"params": params}, given, h)),
+                             np.asarray(cell.apply({"params": params}, x, h)),
+                             rtol=1e-5, atol=1e-5)
 
 
 def test_block_mean_matches_avg_pool_definition():

@@ -88,6 +88,28 @@ def test_remat_modes_give_same_outputs_and_gradients(sweep_inputs):
                                  atol=1e-5 * float(jnp.max(jnp.abs(b))))
 
 
+def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, monkeypatch):
+  # The sweep convolves the cost maps by parts after initialisation; plain cost maps
+  # (what initialisation runs) must give the same outputs and parameter gradients.
+  fl, fr, params = sweep_inputs
+  weights = jnp.asarray(np.random.default_rng(3).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
+
+  def loss(p, fl):
+    outs = _Sweep(remat="step").apply({"params": p}, fl, fr, 7, True)
+    return sum(jnp.sum(o * w) for o, w in zip(outs, weights))
+
+  grad = lambda: jax.value_and_grad(loss, argnums=(0, 1))(params, fl)
+  by_parts = grad()
+  original = aggregation.cost_inputs
+  monkeypatch.setattr(aggregation, "cost_inputs",
+                      lambda step, p, fl, fr: original(step, None, fl, fr))
+  plain = grad()
+  np.testing.assert_allclose(float(by_parts[0]), float(plain[0]), rtol=1e-5)
+  for a, b in zip(jax.tree.leaves(by_parts[1]), jax.tree.leaves(plain[1])):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
+                               atol=1e-5 * float(jnp.max(jnp.abs(b))))
+
+
 def test_nested_remat_handles_a_prime_number_of_steps(sweep_inputs):
   fl, fr, params = sweep_inputs
   # 5 steps run as 3 chunks of 2: the padded step must leave states and outputs alone.

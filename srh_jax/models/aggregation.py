@@ -38,7 +38,9 @@ class SRHStep(nn.Module):
   """One disparity of the stacked recurrent hourglass (SPEC rows 1-16).
 
   State: (h1a, h2a) (B, h, w, 32); (h3a, h1b) (B, h/2, w/2, 48); (h4a, h2b) (B, h/4, w/4, 64).
+  The cost map is a (B, h, w, 64) array or its `convgru.InputConv` (see `cost_inputs`).
   """
+  FIRST_GRU = "gru1a"  # the ConvGRU that reads the cost map
   dtype: Any = jnp.float32
 
   @staticmethod
@@ -79,6 +81,7 @@ class SRHStep(nn.Module):
 
 class StackedGRUStep(nn.Module):
   """The RMVSNet-style ablation: three stacked 3x3 ConvGRUs (32 ch), then the 2-conv head."""
+  FIRST_GRU = "gru1"
   dtype: Any = jnp.float32
 
   @staticmethod
@@ -94,6 +97,36 @@ class StackedGRUStep(nn.Module):
       x = convgru.ConvGRU(32, self.dtype, name=f"gru{j + 1}")(x, h)
       new_state.append(x)
     return tuple(new_state), (Head(self.dtype, name="head")(x),)
+
+
+def cost_inputs(step, params, f_left, f_right_padded):
+  """What each disparity step reads in place of its cost map, and how.
+
+  The first ConvGRU's convolutions of the cost maps are computed by parts
+  (`cost.conv_parts`): the disparity-independent parts once, then a few selects and a
+  shifted slice per step, saving two thirds of that ConvGRU's multiply-adds.
+
+  Args:
+    step: the step module (`SRHStep` or `StackedGRUStep`).
+    params: its parameters, or None (initialisation) for plain cost maps.
+    f_left: (B, h, w, C) left features.
+    f_right_padded: (B, h, w + P, C) from `cost.pad_right_features`.
+
+  Returns:
+    (inputs, at): `at(inputs, i)` is the step input of disparity index i.
+  """
+  if params is None:
+    return (f_left, f_right_padded), lambda inputs, i: cost.cost_map(*inputs, i)
+  gru = params[step.FIRST_GRU]
+  channels, features = 2 * f_left.shape[-1], gru["Conv_ct"]["kernel"].shape[-1]
+  kernel = jnp.concatenate([gru["ConvGates"]["kernel"], gru["Conv_ct"]["kernel"]], axis=-1)
+  parts = cost.conv_parts(f_left, f_right_padded, kernel[:, :, :channels].astype(f_left.dtype))
+
+  def at(parts, i):
+    y = cost.conv_at(parts, i)
+    return convgru.InputConv(channels, y[..., :2 * features], y[..., 2 * features:])
+
+  return parts, at
 
 
 def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train, fold=None):
@@ -116,40 +149,43 @@ def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train, fold=Non
   """
   padded = cost.pad_right_features(f_right, num_steps)
   state = model.aggregator.initial_state(f_left)
+  # Initialisation creates the parameters on plain cost maps.
+  params = None if model.is_initializing() else model.aggregator.variables["params"]
+  inputs, at = cost_inputs(model.aggregator, params, f_left, padded)
   scan = lambda fn: nn.scan(fn, variable_broadcast="params", split_rngs={"params": False},
-                            in_axes=(0, nn.broadcast, nn.broadcast))
+                            in_axes=(0, nn.broadcast))
   step_remat = (lambda fn: fn) if remat == "none" else (
       lambda fn: nn.remat(fn, prevent_cse=False))
 
-  def step(mdl, carry, i, fl, fr):
-    return mdl.aggregator(carry, cost.cost_map(fl, fr, i), train)
+  def step(mdl, carry, i, inputs):
+    return mdl.aggregator(carry, at(inputs, i), train)
 
   if fold is not None:
-    def fold_step(mdl, carry, i, fl, fr):
+    def fold_step(mdl, carry, i, inputs):
       state, folded = carry
-      state, outs = step(mdl, state, i, fl, fr)
+      state, outs = step(mdl, state, i, inputs)
       return (state, fold.update(folded, outs[-1].astype(jnp.float32), i)), None
 
     (_, folded), _ = scan(fold_step)(model, (state, fold.init(f_left.shape[0])),
-                                     jnp.arange(num_steps), f_left, padded)
+                                     jnp.arange(num_steps), inputs)
     return fold.result(folded)
   if remat == "nested":
     chunk = max(1, round(math.sqrt(num_steps)))
     num_chunks = -(-num_steps // chunk)
 
-    def masked_step(mdl, carry, i, fl, fr):
+    def masked_step(mdl, carry, i, inputs):
       # Steps past the last disparity (padding of the final chunk) leave the state alone.
-      new, outs = step(mdl, carry, i, fl, fr)
+      new, outs = step(mdl, carry, i, inputs)
       return jax.tree.map(lambda a, b: jnp.where(i < num_steps, a, b), new, carry), outs
 
-    def chunk_fn(mdl, carry, idx, fl, fr):
-      return scan(step_remat(masked_step))(mdl, carry, idx, fl, fr)
+    def chunk_fn(mdl, carry, idx, inputs):
+      return scan(step_remat(masked_step))(mdl, carry, idx, inputs)
 
     idx = jnp.arange(num_chunks * chunk).reshape(num_chunks, chunk)
-    _, outs = scan(nn.remat(chunk_fn, prevent_cse=False))(model, state, idx, f_left, padded)
+    _, outs = scan(nn.remat(chunk_fn, prevent_cse=False))(model, state, idx, inputs)
     outs = jax.tree.map(lambda o: o.reshape((-1,) + o.shape[2:])[:num_steps], outs)
   else:
-    _, outs = scan(step_remat(step))(model, state, jnp.arange(num_steps), f_left, padded)
+    _, outs = scan(step_remat(step))(model, state, jnp.arange(num_steps), inputs)
   # Scan outputs are (num_steps, B, h, w); the regression wants disparity second.
   return tuple(jnp.swapaxes(o, 0, 1).astype(jnp.float32) for o in outs)
 

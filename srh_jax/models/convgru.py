@@ -4,28 +4,42 @@
   c = tanh(GN(Conv(concat[x, r * h])));  h' = u * h + (1 - u) * c
 """
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from srh_jax.models import layers
 
 
+class InputConv(NamedTuple):
+  """A ConvGRU input given by its convolutions (no bias) with the input rows of the two
+  kernels, computed elsewhere: `channels` input channels, `gates` (B, h, w, 2 features),
+  `candidate` (B, h, w, features)."""
+  channels: int
+  gates: jax.Array
+  candidate: jax.Array
+
+
 class ConvGRU(nn.Module):
-  """(B, h, w, Cx), state (B, h, w, features) -> new state (B, h, w, features)."""
+  """(B, h, w, Cx) or `InputConv`, state (B, h, w, features) -> new state (B, h, w, features)."""
   features: int
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x, state):
     gn = layers.group_norm(self.features, dtype=self.dtype, name="gn")
-    gates = layers.Conv(2 * self.features, use_bias=True, dtype=self.dtype,
-                        name="ConvGates")(jnp.concatenate([x, state], axis=-1))
+
+    def conv(name, features, h, part):
+      layer = layers.Conv(features, use_bias=True, dtype=self.dtype, name=name)
+      if isinstance(x, InputConv):
+        return getattr(x, part) + layer(h, skipped_inputs=x.channels)
+      return layer(jnp.concatenate([x, h], axis=-1))
+
+    gates = conv("ConvGates", 2 * self.features, state, "gates")
     reset_gate, update_gate = jnp.split(gates, 2, axis=-1)
     reset_gate = nn.sigmoid(gn(reset_gate))
     update_gate = nn.sigmoid(gn(update_gate))
-    candidate = layers.Conv(self.features, use_bias=True, dtype=self.dtype, name="Conv_ct")(
-        jnp.concatenate([x, reset_gate * state], axis=-1))
-    candidate = jnp.tanh(gn(candidate))
+    candidate = jnp.tanh(gn(conv("Conv_ct", self.features, reset_gate * state, "candidate")))
     return update_gate * state + (1 - update_gate) * candidate

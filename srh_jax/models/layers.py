@@ -108,14 +108,17 @@ class Conv(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x):
+  def __call__(self, x, skipped_inputs=0):
+    """x: (B, *spatial, Cin). skipped_inputs: leading input channels of the kernel that x
+    lacks, whose share of the convolution is computed elsewhere (the first ConvGRU's
+    cost-map half, see `cost.conv_parts`); x meets the kernel's remaining input rows."""
     ks = tuple(self.kernel_size)
-    nd = len(ks)
-    kernel = self.param("kernel", conv_kernel_init, ks + (x.shape[-1], self.features))
-    y = conv(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding,
-             self.dilation)
+    cin = skipped_inputs + x.shape[-1]
+    kernel = self.param("kernel", conv_kernel_init, ks + (cin, self.features))
+    y = conv(x.astype(self.dtype), kernel[..., skipped_inputs:, :].astype(self.dtype),
+             self.strides, self.padding, self.dilation)
     if self.use_bias:
-      bias = self.param("bias", _fan_in_bias_init(x.shape[-1] * math.prod(ks)), (self.features,))
+      bias = self.param("bias", _fan_in_bias_init(cin * math.prod(ks)), (self.features,))
       y = y + bias.astype(self.dtype)
     return y
 

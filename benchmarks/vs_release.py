@@ -1,0 +1,183 @@
+"""Same-run comparison with the authors' PyTorch release: time and peak RSS per pass.
+
+The release (github.com/hongzhidu/SRHNet) is not part of this project: point
+--release_dir at a checkout of it (the directory holding models/SHRNet.py). Its model
+runs on the CPU with random weights, its `.cuda()` calls made no-ops and its SPP's
+`align_corners='False'` (a string, which current torch rejects) passed as the bool False,
+under torch.set_num_threads(--threads). Ours runs the same pass: evaluation at max_disp 192, or
+one training step (the 0.4 / 1.2 smooth-L1 loss of both heads and its gradient, no
+optimiser update) with remat "step".
+
+Each (mode, size) is measured --rounds times, alternating release and ours, each time in
+a fresh process: --warmup untimed passes, then the median of --runs timed ones, and the
+process's peak RSS. Alternating in one run is what makes the two comparable on a
+machine whose speed drifts with other tenants' work.
+
+  PYTHONPATH=. python benchmarks/vs_release.py --release_dir ~/src/SRHNet \
+      --modes eval,train --sizes 256x512,384x1248
+"""
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+
+def release_worker(config):
+  """Child: the release's SHRNet, one configuration; prints one JSON line."""
+  import resource
+  import torch
+  import torch.nn.functional as F
+  torch.set_num_threads(config["threads"])
+  torch.Tensor.cuda = lambda self, *args, **kwargs: self  # the release allocates with .cuda()
+  interpolate = F.interpolate
+
+  def interpolate_bool(*args, align_corners=None, **kwargs):
+    if isinstance(align_corners, str):
+      align_corners = align_corners == "True"
+    return interpolate(*args, align_corners=align_corners, **kwargs)
+
+  F.interpolate = interpolate_bool
+  sys.path.insert(0, config["release_dir"])
+  from models.SHRNet import SHRNet  # pylint: disable=import-outside-toplevel
+
+  torch.manual_seed(0)
+  height, width = config["height"], config["width"]
+  model = SHRNet(maxdisp=config["max_disp"])
+  left, right = torch.randn(2, 1, 3, height, width)
+  gt = torch.rand(1, height, width) * config["max_disp"]
+
+  def run():
+    if config["mode"] == "eval":
+      model.eval()
+      with torch.no_grad():
+        model(left, right)
+      return
+    model.train()
+    model.zero_grad()
+    d1, d2 = model(left, right)
+    mask = (gt > 0) & (gt < config["max_disp"])
+    loss = (0.4 * F.smooth_l1_loss(d1[mask], gt[mask]) +
+            1.2 * F.smooth_l1_loss(d2[mask], gt[mask]))
+    loss.backward()
+
+  _time_and_report(run, config, resource)
+
+
+def ours_worker(config):
+  """Child: srh-jax, one configuration; prints one JSON line."""
+  import resource
+  import jax
+  from benchmarks import common
+  model = common.make_model("srh", config["max_disp"], "streaming", "step")
+  variables = common.init_variables(model)
+  fn, args = common.pass_args(model, config["mode"], 1, config["height"], config["width"],
+                              variables)
+  compiled = jax.jit(fn).lower(*args).compile()
+  _time_and_report(lambda: jax.block_until_ready(compiled(*args)), config, resource)
+
+
+def _time_and_report(run, config, resource):
+  for _ in range(config["warmup"]):
+    run()
+  walls = []
+  for _ in range(config["runs"]):
+    start = time.perf_counter()
+    run()
+    walls.append(time.perf_counter() - start)
+  peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+  print(json.dumps({"wall_s": statistics.median(walls), "walls": walls,
+                    "peak_rss_bytes": peak}), flush=True)
+
+
+def measure(impl, config, timeout):
+  """Runs one configuration in a fresh process; the parsed JSON line, or an error."""
+  cmd = [sys.executable, os.path.abspath(__file__), "--worker", impl, "--config",
+         json.dumps(config)]
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+      [os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+       os.environ.get("PYTHONPATH", "")]))
+  try:
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+  except subprocess.TimeoutExpired:
+    return {"error": f"over {timeout} s"}
+  lines = [l for l in proc.stdout.splitlines() if l.startswith("{")]
+  if proc.returncode or not lines:
+    return {"error": f"exit {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}"}
+  return json.loads(lines[-1])
+
+
+def markdown(result):
+  lines = [f"{result['date']}, {result['machine']['cpu']}, {result['machine']['cores']} cores, "
+           f"torch threads {result['threads']}, max_disp {result['max_disp']}", "",
+           "| mode | size | round | release s | ours s | speed-up | release peak RSS GiB | "
+           "ours peak RSS GiB | ours / release RSS | load (1 min) |", "|" + "---|" * 10]
+  gib = 2.0 ** 30
+  for r in result["rows"]:
+    rel, our = r["release"], r["ours"]
+    if "error" in rel or "error" in our:
+      lines.append(f"| {r['mode']} | {r['size']} | {r['round']} | "
+                   f"{rel.get('error', round(rel.get('wall_s', 0), 3))} | "
+                   f"{our.get('error', round(our.get('wall_s', 0), 3))} | | | | | |")
+      continue
+    lines.append(
+        f"| {r['mode']} | {r['size']} | {r['round']} | {rel['wall_s']:.3f} | "
+        f"{our['wall_s']:.3f} | {rel['wall_s'] / our['wall_s']:.2f}x | "
+        f"{rel['peak_rss_bytes'] / gib:.2f} | {our['peak_rss_bytes'] / gib:.2f} | "
+        f"{our['peak_rss_bytes'] / rel['peak_rss_bytes']:.2f} | {r['load']:.1f} |")
+  return "\n".join(lines) + "\n"
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--release_dir", help="checkout of hongzhidu/SRHNet")
+  parser.add_argument("--modes", default="eval,train")
+  parser.add_argument("--sizes", default="256x512,384x1248")
+  parser.add_argument("--train_sizes", default="256x512")
+  parser.add_argument("--max_disp", type=int, default=192)
+  parser.add_argument("--threads", type=int, default=2)
+  parser.add_argument("--rounds", type=int, default=3)
+  parser.add_argument("--runs", type=int, default=3)
+  parser.add_argument("--warmup", type=int, default=1)
+  parser.add_argument("--timeout", type=int, default=1800)
+  parser.add_argument("--results", default="benchmarks/results/vs_release.json")
+  parser.add_argument("--table", default="benchmarks/results/vs_release.md")
+  parser.add_argument("--worker", help=argparse.SUPPRESS)
+  parser.add_argument("--config", help=argparse.SUPPRESS)
+  args = parser.parse_args()
+  if args.worker:
+    {"release": release_worker, "ours": ours_worker}[args.worker](json.loads(args.config))
+    return
+  if not args.release_dir or not os.path.isfile(
+      os.path.join(args.release_dir, "models", "SHRNet.py")):
+    parser.error(f"--release_dir {args.release_dir!r} must hold the release's models/SHRNet.py")
+  from benchmarks import common
+  result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
+                                                               time.gmtime()),
+            "threads": args.threads, "max_disp": args.max_disp, "rows": []}
+  for mode in args.modes.split(","):
+    for size in (args.sizes if mode == "eval" else args.train_sizes).split(","):
+      height, width = common.parse_size(size)
+      config = {"mode": mode, "height": height, "width": width, "max_disp": args.max_disp,
+                "threads": args.threads, "runs": args.runs, "warmup": args.warmup,
+                "release_dir": os.path.abspath(args.release_dir)}
+      for round_ in range(1, args.rounds + 1):
+        row = {"mode": mode, "size": size, "round": round_,
+               "load": common.load_average()[0]}
+        for impl in ("release", "ours"):
+          row[impl] = measure(impl, config, args.timeout)
+        result["rows"].append(row)
+        print(markdown(dict(result, rows=[row])).splitlines()[-1], flush=True)
+        os.makedirs(os.path.dirname(args.results) or ".", exist_ok=True)
+        with open(args.results, "w") as f:
+          json.dump(result, f, indent=1)
+        with open(args.table, "w") as f:
+          f.write(markdown(result))
+  print(markdown(result))
+
+
+if __name__ == "__main__":
+  main()

@@ -23,19 +23,28 @@ class InputConv(NamedTuple):
 
 
 class ConvGRU(nn.Module):
-  """(B, h, w, Cx) or `InputConv`, state (B, h, w, features) -> new state (B, h, w, features)."""
+  """(B, h, w, Cx) or `InputConv`, state (B, h, w, features) -> new state (B, h, w, features).
+
+  Each convolution of a concatenation [x, h] runs as the sum of its two halves' convolutions:
+  the input's two do not wait for the gates, so XLA runs them alongside the state's
+  (about 5% faster evaluation on 2 cores), and they can be given precomputed.
+  """
   features: int
   dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, x, state):
     gn = layers.group_norm(self.features, dtype=self.dtype, name="gn")
+    given = isinstance(x, InputConv)
+    channels = x.channels if given else x.shape[-1]
 
     def conv(name, features, h, part):
       layer = layers.Conv(features, use_bias=True, dtype=self.dtype, name=name)
-      if isinstance(x, InputConv):
-        return getattr(x, part) + layer(h, skipped_inputs=x.channels)
-      return layer(jnp.concatenate([x, h], axis=-1))
+      y = layer(h, skipped_inputs=channels)  # the state's half, and the bias
+      if given:
+        return getattr(x, part) + y
+      kernel = layer.variables["params"]["kernel"][..., :channels, :]
+      return layers.conv(x.astype(self.dtype), kernel.astype(self.dtype)) + y
 
     gates = conv("ConvGates", 2 * self.features, state, "gates")
     reset_gate, update_gate = jnp.split(gates, 2, axis=-1)

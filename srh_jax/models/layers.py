@@ -110,8 +110,8 @@ class Conv(nn.Module):
   @nn.compact
   def __call__(self, x, skipped_inputs=0):
     """x: (B, *spatial, Cin). skipped_inputs: leading input channels of the kernel that x
-    lacks, whose share of the convolution is computed elsewhere (the first ConvGRU's
-    cost-map half, see `cost.conv_parts`); x meets the kernel's remaining input rows."""
+    lacks, whose share of the convolution is computed elsewhere (a ConvGRU's input half,
+    see `convgru.ConvGRU`); x meets the kernel's remaining input rows."""
     ks = tuple(self.kernel_size)
     cin = skipped_inputs + x.shape[-1]
     kernel = self.param("kernel", conv_kernel_init, ks + (cin, self.features))

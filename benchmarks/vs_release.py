@@ -110,11 +110,35 @@ def measure(impl, config, timeout):
   return json.loads(lines[-1])
 
 
+def summary(rows):
+  """Per (mode, size): the fastest and the median of every timed run of every round, and
+  the largest peak RSS. Other work on the machine only ever adds time, so the fastest
+  runs are the least disturbed."""
+  lines = ["| mode | size | runs | release fastest s | ours fastest s | speed-up (fastest) | "
+           "release median s | ours median s | speed-up (median) | release peak RSS GiB | "
+           "ours peak RSS GiB |", "|" + "---|" * 11]
+  groups = {}
+  for r in rows:
+    if "error" not in r["release"] and "error" not in r["ours"]:
+      groups.setdefault((r["mode"], r["size"]), []).append(r)
+  for (mode, size), group in groups.items():
+    walls = {k: [w for r in group for w in r[k]["walls"]] for k in ("release", "ours")}
+    peak = {k: max(r[k]["peak_rss_bytes"] for r in group) / 2.0 ** 30 for k in walls}
+    fast = {k: min(v) for k, v in walls.items()}
+    med = {k: statistics.median(v) for k, v in walls.items()}
+    lines.append(f"| {mode} | {size} | {len(walls['ours'])} | {fast['release']:.2f} | "
+                 f"{fast['ours']:.2f} | {fast['release'] / fast['ours']:.2f}x | "
+                 f"{med['release']:.2f} | {med['ours']:.2f} | {med['release'] / med['ours']:.2f}x | "
+                 f"{peak['release']:.2f} | {peak['ours']:.2f} |")
+  return lines
+
+
 def markdown(result):
   lines = [f"{result['date']}, {result['machine']['cpu']}, {result['machine']['cores']} cores, "
-           f"torch threads {result['threads']}, max_disp {result['max_disp']}", "",
-           "| mode | size | round | release s | ours s | speed-up | release peak RSS GiB | "
-           "ours peak RSS GiB | ours / release RSS | load (1 min) |", "|" + "---|" * 10]
+           f"torch threads {result['threads']}, max_disp {result['max_disp']}", ""]
+  lines += summary(result["rows"]) + ["", "Each round (median of its runs):", ""]
+  lines += ["| mode | size | round | release s | ours s | speed-up | release peak RSS GiB | "
+            "ours peak RSS GiB | ours / release RSS | load (1 min) |", "|" + "---|" * 10]
   gib = 2.0 ** 30
   for r in result["rows"]:
     rel, our = r["release"], r["ours"]
@@ -145,11 +169,19 @@ def main():
   parser.add_argument("--timeout", type=int, default=1800)
   parser.add_argument("--results", default="benchmarks/results/vs_release.json")
   parser.add_argument("--table", default="benchmarks/results/vs_release.md")
+  parser.add_argument("--report_only", action="store_true", help="re-render --results")
   parser.add_argument("--worker", help=argparse.SUPPRESS)
   parser.add_argument("--config", help=argparse.SUPPRESS)
   args = parser.parse_args()
   if args.worker:
     {"release": release_worker, "ours": ours_worker}[args.worker](json.loads(args.config))
+    return
+  if args.report_only:
+    with open(args.results) as f:
+      result = json.load(f)
+    with open(args.table, "w") as f:
+      f.write(markdown(result))
+    print(markdown(result))
     return
   if not args.release_dir or not os.path.isfile(
       os.path.join(args.release_dir, "models", "SHRNet.py")):

@@ -7,7 +7,8 @@ analysis (`common.pass_flops` adds the scan steps XLA counts once). The dense ma
 rate of the same dtype is measured in the same run, and the pass's FLOP rate is given
 as a fraction of it. A training step is value_and_grad of the loss w.r.t. the
 parameters (no optimiser update). With --stages, the evaluation pass is also split into
-its stages (features, one aggregation step times the number of steps, regression).
+its stages (features, the first ConvGRU's cost-map convolution parts, one aggregation
+step times the number of steps, regression).
 bfloat16 evaluation is compared with float32 on the same weights and images.
 
   PYTHONPATH=. python benchmarks/speed.py --sizes 256x512,384x1248 --dtypes float32,bfloat16
@@ -63,8 +64,10 @@ def stage_rows(model, height, width, variables, warmup, runs):
   if model.aggregation != "cnn3d":
     step = common.step_module(model)
     params = {"params": variables["params"]["aggregator"]}
+    parts = lambda p, fl, fr: aggregation.cost_inputs(step, p["params"], fl, fr)[0]
     inputs, at = aggregation.cost_inputs(step, params["params"], f, padded)
     one = lambda p, s, inputs: step.apply(p, s, at(inputs, steps // 2), False)
+    stages.append(("cost-map convolution parts", 1, parts, (params, f, padded)))
     stages.append((f"aggregation step x {steps}", steps, one,
                    (params, step.initial_state(f), inputs)))
   stages.append((f"regression ({model.regression})", 1,

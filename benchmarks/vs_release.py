@@ -1,4 +1,4 @@
-"""Same-run comparison with the authors' PyTorch release: time and peak RSS per pass.
+"""Same-run comparison with the authors' PyTorch release: time per pass and process peak RSS.
 
 The release (github.com/hongzhidu/SRHNet) is not part of this project: point
 --release_dir at a checkout of it (the directory holding models/SHRNet.py). Its model
@@ -8,10 +8,11 @@ under torch.set_num_threads(--threads). Ours runs the same pass: evaluation at m
 one training step (the 0.4 / 1.2 smooth-L1 loss of both heads and its gradient, no
 optimiser update) with remat "step".
 
-Each (mode, size) is measured --rounds times, alternating release and ours, each time in
-a fresh process: --warmup untimed passes, then the median of --runs timed ones, and the
-process's peak RSS. Alternating in one run is what makes the two comparable on a
-machine whose speed drifts with other tenants' work.
+Each (mode, size) is measured --rounds times, alternating release and ours (which goes
+first alternates too), each time in a fresh process pinned to --threads cores: --warmup
+untimed passes, then --runs timed ones, and the process's peak RSS (imports, compilation and
+the passes). Alternating in one run is what makes the two comparable on a machine whose
+speed drifts with other tenants' work.
 
   PYTHONPATH=. python benchmarks/vs_release.py --release_dir ~/src/SRHNet \
       --modes eval,train --sizes 256x512,384x1248
@@ -81,6 +82,7 @@ def ours_worker(config):
 
 
 def _time_and_report(run, config, resource):
+  """Times `run` and prints the JSON line; ru_maxrss is in KiB (Linux)."""
   for _ in range(config["warmup"]):
     run()
   walls = []
@@ -95,8 +97,8 @@ def _time_and_report(run, config, resource):
 
 def measure(impl, config, timeout):
   """Runs one configuration in a fresh process; the parsed JSON line, or an error."""
-  cmd = [sys.executable, os.path.abspath(__file__), "--worker", impl, "--config",
-         json.dumps(config)]
+  cmd = ["taskset", "-c", f"0-{config['threads'] - 1}", sys.executable, os.path.abspath(__file__),
+         "--worker", impl, "--config", json.dumps(config)]
   env = dict(os.environ, PYTHONPATH=os.pathsep.join(
       [os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
        os.environ.get("PYTHONPATH", "")]))
@@ -106,7 +108,8 @@ def measure(impl, config, timeout):
     return {"error": f"over {timeout} s"}
   lines = [l for l in proc.stdout.splitlines() if l.startswith("{")]
   if proc.returncode or not lines:
-    return {"error": f"exit {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}"}
+    last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+    return {"error": f"exit {proc.returncode}: {last}"}
   return json.loads(lines[-1])
 
 
@@ -115,12 +118,14 @@ def summary(rows):
   the largest peak RSS. Other work on the machine only ever adds time, so the fastest
   runs are the least disturbed."""
   lines = ["| mode | size | runs | release fastest s | ours fastest s | speed-up (fastest) | "
-           "release median s | ours median s | speed-up (median) | release peak RSS GiB | "
-           "ours peak RSS GiB |", "|" + "---|" * 11]
-  groups = {}
+           "release median s | ours median s | speed-up (median) | release process peak RSS "
+           "GiB | ours process peak RSS GiB |", "|" + "---|" * 11]
+  groups, failed = {}, 0
   for r in rows:
     if "error" not in r["release"] and "error" not in r["ours"]:
       groups.setdefault((r["mode"], r["size"]), []).append(r)
+    else:
+      failed += 1
   for (mode, size), group in groups.items():
     walls = {k: [w for r in group for w in r[k]["walls"]] for k in ("release", "ours")}
     peak = {k: max(r[k]["peak_rss_bytes"] for r in group) / 2.0 ** 30 for k in walls}
@@ -130,12 +135,15 @@ def summary(rows):
                  f"{fast['ours']:.2f} | {fast['release'] / fast['ours']:.2f}x | "
                  f"{med['release']:.2f} | {med['ours']:.2f} | {med['release'] / med['ours']:.2f}x | "
                  f"{peak['release']:.2f} | {peak['ours']:.2f} |")
+  if failed:
+    lines += ["", f"{failed} round(s) with an error are left out (see the rounds below)."]
   return lines
 
 
 def markdown(result):
+  setup = "".join(f", {k} {result[k]}" for k in ("rounds", "runs", "warmup") if k in result)
   lines = [f"{result['date']}, {result['machine']['cpu']}, {result['machine']['cores']} cores, "
-           f"torch threads {result['threads']}, max_disp {result['max_disp']}", ""]
+           f"threads {result['threads']}, max_disp {result['max_disp']}{setup}", ""]
   lines += summary(result["rows"]) + ["", "Each round (median of its runs):", ""]
   lines += ["| mode | size | round | release s | ours s | speed-up | release peak RSS GiB | "
             "ours peak RSS GiB | ours / release RSS | load (1 min) |", "|" + "---|" * 10]
@@ -189,7 +197,8 @@ def main():
   from benchmarks import common
   result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                time.gmtime()),
-            "threads": args.threads, "max_disp": args.max_disp, "rows": []}
+            "threads": args.threads, "max_disp": args.max_disp, "rounds": args.rounds,
+            "runs": args.runs, "warmup": args.warmup, "rows": []}
   for mode in args.modes.split(","):
     for size in (args.sizes if mode == "eval" else args.train_sizes).split(","):
       height, width = common.parse_size(size)
@@ -199,7 +208,7 @@ def main():
       for round_ in range(1, args.rounds + 1):
         row = {"mode": mode, "size": size, "round": round_,
                "load": common.load_average()[0]}
-        for impl in ("release", "ours"):
+        for impl in ("release", "ours")[::1 if round_ % 2 else -1]:
           row[impl] = measure(impl, config, args.timeout)
         result["rows"].append(row)
         print(markdown(dict(result, rows=[row])).splitlines()[-1], flush=True)

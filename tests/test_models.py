@@ -90,20 +90,28 @@ def test_remat_modes_give_same_outputs_and_gradients(sweep_inputs):
 
 def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, monkeypatch):
   # The sweep convolves the cost maps by parts after initialisation; plain cost maps
-  # (what initialisation runs) must give the same outputs and parameter gradients.
+  # (what initialisation runs) must give the same outputs and gradients (parameters and
+  # both feature maps).
   fl, fr, params = sweep_inputs
   weights = jnp.asarray(np.random.default_rng(3).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
 
-  def loss(p, fl):
+  def loss(p, fl, fr):
     outs = _Sweep(remat="step").apply({"params": p}, fl, fr, 7, True)
     return sum(jnp.sum(o * w) for o, w in zip(outs, weights))
 
-  grad = lambda: jax.value_and_grad(loss, argnums=(0, 1))(params, fl)
-  by_parts = grad()
+  grad = lambda: jax.value_and_grad(loss, argnums=(0, 1, 2))(params, fl, fr)
   original = aggregation.cost_inputs
-  monkeypatch.setattr(aggregation, "cost_inputs",
-                      lambda step, p, fl, fr: original(step, None, fl, fr))
+  calls = []
+
+  def spy(step, p, fl, fr, plain):
+    calls.append(p is not None and not plain)
+    return original(step, None if plain else p, fl, fr)
+
+  monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=False))
+  by_parts = grad()
+  monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=True))
   plain = grad()
+  assert calls == [True, False]  # the sweep took the by-parts path, then the plain one
   np.testing.assert_allclose(float(by_parts[0]), float(plain[0]), rtol=1e-5)
   for a, b in zip(jax.tree.leaves(by_parts[1]), jax.tree.leaves(plain[1])):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,

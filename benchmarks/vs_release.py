@@ -61,6 +61,8 @@ def release_worker(config):
     model.zero_grad()
     d1, d2 = model(left, right)
     mask = (gt > 0) & (gt < config["max_disp"])
+    # common.LOSS_WEIGHTS["srh"]; common is not imported here, since it would load JAX into
+    # the release's process and its peak RSS.
     loss = (0.4 * F.smooth_l1_loss(d1[mask], gt[mask]) +
             1.2 * F.smooth_l1_loss(d2[mask], gt[mask]))
     loss.backward()
@@ -199,6 +201,9 @@ def main():
                                                                time.gmtime()),
             "threads": args.threads, "max_disp": args.max_disp, "rounds": args.rounds,
             "runs": args.runs, "warmup": args.warmup, "rows": []}
+  for mode in args.modes.split(","):
+    if mode not in ("eval", "train"):
+      parser.error(f"--modes takes eval and train, got {mode!r}")
   for mode in args.modes.split(","):
     for size in (args.sizes if mode == "eval" else args.train_sizes).split(","):
       height, width = common.parse_size(size)

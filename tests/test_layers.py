@@ -180,6 +180,8 @@ def test_convgru_on_input_convolutions_equals_convgru_on_input():
   kernel = jnp.concatenate([params["ConvGates"]["kernel"], params["Conv_ct"]["kernel"]], -1)
   y = layers.conv(x, kernel[:, :, :cx])
   given = convgru.InputConv(cx, y[..., :2 * ch], y[..., 2 * ch:])
+  assert jnp.array_equal(convgru.InputConv.kernel(params, cx), kernel[:, :, :cx])
+  assert all(jnp.array_equal(a, b) for a, b in zip(convgru.InputConv.split(cx, y), given))
   np.testing.assert_allclose(np.asarray(cell.apply({"params": params}, given, h)),
                              np.asarray(cell.apply({"params": params}, x, h)),
                              rtol=1e-5, atol=1e-5)

@@ -117,16 +117,10 @@ def cost_inputs(step, params, f_left, f_right_padded):
   """
   if params is None:
     return (f_left, f_right_padded), lambda inputs, i: cost.cost_map(*inputs, i)
-  gru = params[step.FIRST_GRU]
-  channels, features = 2 * f_left.shape[-1], gru["Conv_ct"]["kernel"].shape[-1]
-  kernel = jnp.concatenate([gru["ConvGates"]["kernel"], gru["Conv_ct"]["kernel"]], axis=-1)
-  parts = cost.conv_parts(f_left, f_right_padded, kernel[:, :, :channels].astype(f_left.dtype))
-
-  def at(parts, i):
-    y = cost.conv_at(parts, i)
-    return convgru.InputConv(channels, y[..., :2 * features], y[..., 2 * features:])
-
-  return parts, at
+  channels = 2 * f_left.shape[-1]
+  kernel = convgru.InputConv.kernel(params[step.FIRST_GRU], channels)
+  parts = cost.conv_parts(f_left, f_right_padded, kernel.astype(f_left.dtype))
+  return parts, lambda parts, i: convgru.InputConv.split(channels, cost.conv_at(parts, i))
 
 
 def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train, fold=None):

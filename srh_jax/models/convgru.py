@@ -21,6 +21,18 @@ class InputConv(NamedTuple):
   gates: jax.Array
   candidate: jax.Array
 
+  @staticmethod
+  def kernel(params, channels):
+    """A ConvGRU's input rows of both kernels side by side: (3, 3, channels, 3 features)."""
+    kernel = jnp.concatenate([params["ConvGates"]["kernel"], params["Conv_ct"]["kernel"]], -1)
+    return kernel[:, :, :channels]
+
+  @classmethod
+  def split(cls, channels, y):
+    """The InputConv of y, x convolved with `kernel`: (B, h, w, 3 features)."""
+    features = y.shape[-1] // 3
+    return cls(channels, y[..., :2 * features], y[..., 2 * features:])
+
 
 class ConvGRU(nn.Module):
   """(B, h, w, Cx) or `InputConv`, state (B, h, w, features) -> new state (B, h, w, features).

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from srh_jax import host_memory
 from srh_jax.models import aggregation
 from srh_jax.models import cost
 from srh_jax.models import srhnet
@@ -43,9 +44,10 @@ def csv(kind):
 
 
 def make_model(aggregation_name="srh", max_disp=192, regression_mode="volume", remat="step",
-               dtype="float32"):
+               dtype="float32", remat_features=False):
   return srhnet.SRHNet(max_disp=max_disp, aggregation=aggregation_name, remat=remat,
-                       regression=regression_mode, dtype=DTYPES[dtype])
+                       remat_features=remat_features, regression=regression_mode,
+                       dtype=DTYPES[dtype])
 
 
 def init_variables(model, seed=0):
@@ -104,6 +106,16 @@ def pass_args(model, mode, batch, height, width, variables):
   raise ValueError(f"mode must be 'eval' or 'train', got {mode!r}")
 
 
+def compile_pass(fn, args, mode):
+  """Compiles a pass as the project's programs do: a training step as train.py compiles it
+  on CPU (XLA's memory-optimised scheduler; the freed heap handed back after compiling)."""
+  if mode != "train":
+    return jax.jit(fn).lower(*args).compile()
+  compiled = jax.jit(fn, compiler_options=host_memory.CPU_MEMORY_SCHEDULER).lower(*args).compile()
+  host_memory.release_freed_heap()
+  return compiled
+
+
 def memory_analysis(compiled):
   """XLA's compile-time buffer sizes of a compiled function, in bytes."""
   m = compiled.memory_analysis()
@@ -147,7 +159,7 @@ def pass_flops(model, mode, batch, height, width, variables, compiled=None):
   """
   if compiled is None:
     fn, args = pass_args(model, mode, batch, height, width, variables)
-    compiled = jax.jit(fn).lower(*args).compile()
+    compiled = compile_pass(fn, args, mode)
   total = compiled_flops(compiled)
   if model.aggregation == "cnn3d":
     return total

@@ -3,7 +3,8 @@
 For every configuration (aggregation x mode x regression x max_disp x image size) a
 fresh process, run under /usr/bin/time -v, compiles the pass, reports XLA's
 compile-time memory analysis (temp, arguments, outputs) and, unless --no-rss, runs
-one pass; its peak resident set size is the figure compared with the release.
+one pass; its peak resident set size is the figure compared with the release. A training
+step is compiled as train.py compiles it on CPU (`common.compile_pass`).
 Configurations whose XLA estimate exceeds --limit_gib (or the memory available now)
 are recorded as not fitting and never run; a process over --timeout is killed.
 
@@ -26,8 +27,8 @@ import sys
 import time
 
 SIZES = "256x512,384x1248,544x960,1024x2048"
-KEY_FIELDS = ("aggregation", "mode", "regression", "remat", "max_disp", "size", "dtype",
-              "batch", "xla_flags")
+KEY_FIELDS = ("aggregation", "mode", "regression", "remat", "remat_features", "max_disp", "size",
+              "dtype", "batch", "xla_flags")
 
 
 def worker(config, limit_gib, run_pass):
@@ -37,12 +38,12 @@ def worker(config, limit_gib, run_pass):
   from benchmarks import common
 
   model = common.make_model(config["aggregation"], config["max_disp"], config["regression"],
-                            config["remat"], config["dtype"])
+                            config["remat"], config["dtype"], config["remat_features"])
   height, width = common.parse_size(config["size"])
   variables = common.init_variables(model)
   fn, args = common.pass_args(model, config["mode"], config["batch"], height, width, variables)
   start = time.perf_counter()
-  compiled = jax.jit(fn).lower(*args).compile()
+  compiled = common.compile_pass(fn, args, config["mode"])
   report = {"xla": common.memory_analysis(compiled),
             "compile_s": round(time.perf_counter() - start, 1),
             "rss_after_compile": common.peak_rss_bytes()}
@@ -108,7 +109,10 @@ def _load_records(path):
   if not os.path.exists(path):
     return {}
   with open(path) as f:
-    return {_key(r): r for r in json.load(f)["records"]}
+    records = json.load(f)["records"]
+  for r in records:  # written before the option existed
+    r.setdefault("remat_features", False)
+  return {_key(r): r for r in records}
 
 
 def _save(path, record, machine):
@@ -126,6 +130,10 @@ def _key(record):
   return tuple(record.get(k) for k in KEY_FIELDS)
 
 
+def _remat(record):
+  return record["remat"] + (" + features" if record["remat_features"] else "")
+
+
 def _gib(value):
   return "" if value is None else f"{value / 2 ** 30:.2f}"
 
@@ -135,13 +143,13 @@ def markdown(records):
            "XLA args GiB | XLA out GiB | XLA total GiB | peak RSS GiB | pass s | status | "
            "load |",
            "|" + "---|" * 14]
-  order = lambda r: (r["aggregation"], r["mode"], r["regression"], r["remat"],
+  order = lambda r: (r["aggregation"], r["mode"], r["regression"], _remat(r),
                      [int(v) for v in r["size"].split("x")], r["max_disp"])
   for r in sorted(records, key=order):
     xla = r.get("xla", {})
     lines.append(
         f"| {r['aggregation']} | {r['mode']} | {r['regression']} | "
-        f"{r['remat'] if r['mode'] == 'train' else '-'} | {r['max_disp']} | {r['size']} | "
+        f"{_remat(r) if r['mode'] == 'train' else '-'} | {r['max_disp']} | {r['size']} | "
         f"{_gib(xla.get('temp'))} | {_gib(xla.get('arguments'))} | {_gib(xla.get('outputs'))} | "
         f"{_gib(xla.get('total'))} | {_gib(r.get('peak_rss'))} | {r.get('pass_s', '')} | "
         f"{r.get('status', '')} | {r['load_before'][0]:.1f} |")
@@ -167,7 +175,7 @@ def plot(records, path_size, path_disp, plot_max_disp, plot_size, plot_train_siz
       if r["mode"] != mode or value is None or not select(r):
         continue
       label = f"{r['aggregation']} / {r['regression']}" + (
-          f" / remat {r['remat']}" if mode == "train" else "")
+          f" / remat {_remat(r)}" if mode == "train" else "")
       groups.setdefault(label, []).append((xkey(r), value / 2 ** 30))
     for label, points in sorted(groups.items()):
       points.sort()
@@ -210,6 +218,8 @@ def main():
   parser.add_argument("--max_disps", type=common.csv(int), default="96,192,384,768")
   parser.add_argument("--sizes", type=common.csv(str), default=SIZES)
   parser.add_argument("--remat", default="step", help="training rematerialisation")
+  parser.add_argument("--remat_features", action="store_true",
+                      help="training also rematerialises the feature extractor's blocks")
   parser.add_argument("--dtype", default="float32", choices=sorted(common.DTYPES))
   parser.add_argument("--batch", type=int, default=1)
   parser.add_argument("--xla_flags", default=os.environ.get("XLA_FLAGS", ""))
@@ -242,6 +252,7 @@ def main():
             for max_disp in args.max_disps:
               config = {"aggregation": agg, "mode": mode, "regression": reg,
                         "remat": args.remat if mode == "train" else "none",
+                        "remat_features": args.remat_features and mode == "train",
                         "max_disp": max_disp, "size": size, "dtype": args.dtype,
                         "batch": args.batch, "xla_flags": args.xla_flags}
               record = measure(config, args)

@@ -136,7 +136,7 @@ def main():
         for height, width in (sizes if mode == "eval" else train_sizes):
           fn, fargs = common.pass_args(model, mode, args.batch, height, width, variables)
           start = time.perf_counter()
-          compiled = jax.jit(fn).lower(*fargs).compile()
+          compiled = common.compile_pass(fn, fargs, mode)
           compile_s = time.perf_counter() - start
           flops = common.pass_flops(model, mode, args.batch, height, width, variables,
                                    compiled)

@@ -79,7 +79,7 @@ def ours_worker(config):
   variables = common.init_variables(model)
   fn, args = common.pass_args(model, config["mode"], 1, config["height"], config["width"],
                               variables)
-  compiled = jax.jit(fn).lower(*args).compile()
+  compiled = common.compile_pass(fn, args, config["mode"])
   _time_and_report(lambda: jax.block_until_ready(compiled(*args)), config, resource)
 
 

@@ -20,6 +20,7 @@ def get_config():
   config.model = ml_collections.ConfigDict()
   config.model.aggregation = "srh"  # "srh", "stacked_gru" or "cnn3d"
   config.model.remat = "step"  # "none", "step" or "nested"
+  config.model.remat_features = False  # also rematerialise the feature extractor's blocks
   config.model.regression = "volume"  # "volume" or "streaming"
   config.model.dtype = "float32"  # "float32" or "bfloat16"
 
@@ -57,6 +58,10 @@ def get_config():
   config.checkpoint_every_steps = 2000
   config.keep_checkpoints = 3
   config.progress_bar = True
+  # On CPU, compile the train step with XLA's memory-optimised scheduler: it keeps the
+  # backward pass's recomputation and transposes from being hoisted into the forward
+  # (about 40% fewer buffer bytes at 256x512; docs/benchmarks.md).
+  config.cpu_memory_scheduler = True
 
   # Multi-host: call jax.distributed.initialize() (cluster settings from the environment).
   config.distributed = False

@@ -35,6 +35,7 @@ def model_options(config):
     raise ValueError(f"config.model.dtype must be one of {tuple(DTYPES)}, got "
                      f"{config.model.dtype!r}")
   return {"aggregation": config.model.aggregation, "remat": config.model.remat,
+          "remat_features": bool(config.model.remat_features),
           "regression": config.model.regression, "dtype": DTYPES[config.model.dtype]}
 
 

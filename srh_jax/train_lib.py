@@ -34,6 +34,7 @@ import tqdm
 
 from srh_jax import checkpoints
 from srh_jax import eval_lib
+from srh_jax import host_memory
 from srh_jax import losses
 from srh_jax import sharding
 from srh_jax import visualize
@@ -200,6 +201,7 @@ class _Setup:
   grad_clip_norm: float
   crop_size: tuple
   steps_per_epoch: int
+  cpu_memory_scheduler: bool
   mesh: jax.sharding.Mesh
 
 
@@ -226,8 +228,11 @@ def _build_programs(setup):
                                    image_size=setup.crop_size), out_shardings=replicated)
   step_fn = functools.partial(train_step, model=model, tx=tx, schedule=schedule,
                               max_disp=setup.max_disp, loss_weights=setup.loss_weights)
+  on_cpu = setup.mesh.devices.flat[0].platform == "cpu"
+  options = host_memory.CPU_MEMORY_SCHEDULER if setup.cpu_memory_scheduler and on_cpu else None
   step_fn = jax.jit(step_fn, in_shardings=(replicated, sharding.batch_sharding(setup.mesh)),
-                    out_shardings=(replicated, replicated), donate_argnums=0)
+                    out_shardings=(replicated, replicated), donate_argnums=0,
+                    compiler_options=options)
   return Programs(model=model, tx=tx, schedule=schedule, init=init, train_step=step_fn)
 
 
@@ -254,7 +259,7 @@ def make_programs(config, steps_per_epoch, mesh):
       lr_drop_factor=float(config.lr_drop_factor), adam_b1=float(config.adam_b1),
       adam_b2=float(config.adam_b2), grad_clip_norm=float(config.grad_clip_norm),
       crop_size=tuple(int(c) for c in config.crop_size), steps_per_epoch=int(steps_per_epoch),
-      mesh=mesh))
+      cpu_memory_scheduler=bool(config.cpu_memory_scheduler), mesh=mesh))
 
 
 def _host_variables(state):
@@ -432,6 +437,11 @@ def train_and_evaluate(config, workdir):
     try:
       while step < total_steps and stop.signal is None:
         batch = sharding.shard_batch(next(iterator), mesh)
+        if step == start_step:
+          # Compiled here (the call below reuses it) so that the compiler's freed heap goes
+          # back to the OS before the step's buffers are allocated.
+          programs.train_step.lower(state, batch).compile()
+          host_memory.release_freed_heap()
         state, metrics = programs.train_step(state, batch)
         if pending:
           # At most one step in flight ahead of the host: the bar's rate is true and a signal is

@@ -8,6 +8,7 @@ import pytest
 
 from srh_jax.models import aggregation
 from srh_jax.models import cost
+from srh_jax.models import features
 from srh_jax.models import srhnet
 
 SIZE = 256  # the smallest image the feature extractor accepts
@@ -178,6 +179,31 @@ def test_variables_serve_a_different_max_disp(srh_model):
   assert float(disp32.max()) <= 32 and np.all(np.isfinite(np.asarray(disp32)))
   # A wider sweep re-weights the same recurrence: the outputs differ, the weights serve both.
   assert not np.allclose(np.asarray(disp16), np.asarray(disp32))
+
+
+def test_rematerialised_features_give_the_same_outputs_statistics_and_gradients(srh_model):
+  _, variables, left, _, _ = srh_model
+  feature_vars = {k: variables[k]["feature"] for k in ("params", "batch_stats")}
+
+  def loss(params, remat):
+    out, updates = features.FeatureExtractor(remat=remat).apply(
+        {"params": params, "batch_stats": feature_vars["batch_stats"]}, left, True,
+        mutable=["batch_stats"])
+    return jnp.sum(out * jnp.cos(out)), (out, updates["batch_stats"])
+
+  results = {remat: jax.jit(jax.value_and_grad(lambda p, r=remat: loss(p, r), has_aux=True))(
+      feature_vars["params"]) for remat in (False, True)}
+  (value, (out, stats)), grads = results[False]
+  (value_r, (out_r, stats_r)), grads_r = results[True]
+  np.testing.assert_allclose(float(value_r), float(value), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(out_r), np.asarray(out), rtol=1e-5, atol=1e-5)
+  for a, b in zip(jax.tree.leaves(stats_r), jax.tree.leaves(stats)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+  assert jax.tree.structure(grads_r) == jax.tree.structure(grads)
+  # 50 layers of float32 in another fusion order: agree to 1e-3 of each leaf's scale.
+  for a, b in zip(jax.tree.leaves(grads_r), jax.tree.leaves(grads)):
+    b = np.asarray(b)
+    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-3, atol=1e-3 * np.abs(b).max())
 
 
 def test_streaming_model_equals_volume_model(srh_model):

@@ -52,10 +52,20 @@ def test_streaming_equals_volume(max_disp, n):
   assert float(jnp.max(jnp.abs(vol - stream))) < 1e-3
 
 
-def test_streaming_gradient_equals_volume_gradient():
-  rng = np.random.default_rng(5)
-  costs = jnp.asarray(rng.normal(size=(1, 9, 4, 4)), jnp.float32)
-  g_vol = jax.grad(lambda c: jnp.sum(regression.volume(c, 32, 16, 16) ** 2))(costs)
-  g_stream = jax.grad(lambda c: jnp.sum(regression.streaming(c, 32, 16, 16) ** 2))(costs)
+@pytest.mark.parametrize("max_disp,n,batch,sharp", [(32, 9, 1, False), (192, 49, 2, False),
+                                                    (48, 13, 1, True)])
+def test_streaming_gradient_equals_volume_gradient(max_disp, n, batch, sharp):
+  # The streaming gradient is a hand-written second scan; the volume's is JAX's autodiff of
+  # the dense resize and softmax. A random cotangent weighs every pixel differently.
+  rng = np.random.default_rng(n)
+  costs = rng.normal(size=(batch, n, 4, 6))
+  if sharp:  # nearly one-hot softmax: exp(-u - M) must stay finite and exact at its peak
+    costs[:, n // 2, 1:3] = -60.0
+  costs = jnp.asarray(costs, jnp.float32)
+  g = jnp.asarray(rng.normal(size=(batch, 16, 24)), jnp.float32)
+  d_vol, vjp_vol = jax.vjp(lambda c: regression.volume(c, max_disp, 16, 24), costs)
+  d_stream, vjp_stream = jax.vjp(lambda c: regression.streaming(c, max_disp, 16, 24), costs)
+  (g_vol,), (g_stream,) = vjp_vol(g), vjp_stream(g)
+  np.testing.assert_allclose(np.asarray(d_stream), np.asarray(d_vol), atol=1e-3)
   assert np.all(np.isfinite(np.asarray(g_stream)))
-  np.testing.assert_allclose(np.asarray(g_stream), np.asarray(g_vol), rtol=1e-3, atol=1e-3)
+  np.testing.assert_allclose(np.asarray(g_stream), np.asarray(g_vol), rtol=1e-3, atol=1e-4)

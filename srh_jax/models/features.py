@@ -68,21 +68,31 @@ class BasicBlock(nn.Module):
 
 
 class FeatureExtractor(nn.Module):
-  """PSMNet feature extractor: (B, H, W, 3) -> (B, H/4, W/4, 32)."""
+  """PSMNet feature extractor: (B, H, W, 3) -> (B, H/4, W/4, 32).
+
+  remat: rematerialise each first convolution and residual block in the backward pass, so
+    that only their inputs are kept from the forward (one more forward of the features).
+  """
   dtype: Any = jnp.float32
+  remat: bool = False
+
+  def _wrap(self, module):
+    return nn.remat(module, static_argnums=(2,)) if self.remat else module
 
   def _layer(self, x, train, name, blocks, features, strides=1, dilation=1):
     downsample = strides != 1 or x.shape[-1] != features
+    block = self._wrap(BasicBlock)
     for b in range(blocks):
-      x = BasicBlock(features, strides if b == 0 else 1, dilation, downsample and b == 0,
-                     dtype=self.dtype, name=f"{name}_{b}")(x, train)
+      x = block(features, strides if b == 0 else 1, dilation, downsample and b == 0,
+                dtype=self.dtype, name=f"{name}_{b}")(x, train)
     return x
 
   @nn.compact
   def __call__(self, image, train=False):
     x = image
+    conv_bn = self._wrap(ConvBN)
     for j, strides in enumerate((2, 1, 1)):
-      x = ConvBN(32, 3, strides, dtype=self.dtype, name=f"firstconv_{j}")(x, train)
+      x = conv_bn(32, 3, strides, dtype=self.dtype, name=f"firstconv_{j}")(x, train)
     x = self._layer(x, train, "layer1", 3, 32)
     raw = self._layer(x, train, "layer2", 16, 64, strides=2)
     x = self._layer(raw, train, "layer3", 3, 128)

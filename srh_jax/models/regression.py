@@ -14,6 +14,8 @@ when upsampling). `StreamingFold` takes the planes one at a time, so that evalua
 can fold each cost map into the softmax as the recurrent sweep produces it.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -115,6 +117,22 @@ class StreamingFold:
       run_max, run_sum, run_dot = new_max, run_sum * scale + e, run_dot * scale + k[slot] * e
     return run_max, run_sum, run_dot, high
 
+  def cotangents(self, low, high, i, run_max, scale, disp):
+    """The gradients on planes i - 1 (low) and i (high, both resized) of the disparity
+    through interval i's output planes (i >= 1), given the final running max M, scale =
+    g / S (g the disparity's cotangent, S the final sum of exp) and the disparity d."""
+    j = i - 1
+    k = jnp.asarray(self.ks, low.dtype)[j]
+    w = jnp.asarray(self.ws, low.dtype)[j]
+    ok = jnp.asarray(self.valid)[j]
+    g_low, g_high = jnp.zeros_like(low), jnp.zeros_like(high)
+    for slot in range(self.ks.shape[1]):
+      # d disp / d u_k = p_k (d - k); unused slots (ok False) contribute nothing.
+      u = (1 - w[slot]) * low + w[slot] * high
+      g_u = jnp.where(ok[slot], jnp.exp(-u - run_max) * scale * (disp - k[slot]), 0)
+      g_low, g_high = g_low + (1 - w[slot]) * g_u, g_high + w[slot] * g_u
+    return g_low, g_high
+
   @staticmethod
   def result(carry):
     _, run_sum, run_dot, _ = carry
@@ -124,18 +142,59 @@ class StreamingFold:
 def streaming(costs, max_disp, height, width):
   """(B, n, h, w) costs -> (B, H, W) disparity, equal to `volume`, in O(H * W) memory.
 
-  A scan of `StreamingFold` over the n low-resolution planes.
+  A scan of `StreamingFold` over the n low-resolution planes. Its gradient (`_streaming_bwd`)
+  is a second scan that recomputes each interval's planes from the final softmax maximum and
+  sum, so training keeps no per-plane state either.
   """
-  b, n = costs.shape[:2]
-  if n < 2:
+  if costs.shape[1] < 2:
     return volume(costs, max_disp, height, width)
+  return _streaming(costs, max_disp, height, width)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
+def _streaming(costs, max_disp, height, width):
+  return _streaming_fwd(costs, max_disp, height, width)[0]
+
+
+def _streaming_fwd(costs, max_disp, height, width):
+  b, n = costs.shape[:2]
   fold = StreamingFold(n, max_disp, height, width)
   body = lambda carry, tap: (fold.update(carry, *tap), None)
-  # Rematerialising each plane's fold keeps the backward pass at the four carried planes
-  # per step instead of every intermediate of its unrolled slots.
-  carry, _ = jax.lax.scan(jax.checkpoint(body), fold.init(b, costs.dtype),
+  carry, _ = jax.lax.scan(body, fold.init(b, costs.dtype),
                           (jnp.moveaxis(costs, 1, 0), jnp.arange(n)))
-  return fold.result(carry)
+  disp = fold.result(carry)
+  return disp, (costs, carry[0], carry[1], disp)
+
+
+def _streaming_bwd(max_disp, height, width, residuals, g):
+  """With p_k = exp(-u_k - M) / S the softmax over the full-resolution planes u_k, the
+  gradient of d = sum_k k p_k is g p_k (d - k) on u_k. Scanning the intervals again, each
+  step resizes plane i, forms the gradients of the two planes its outputs blend, and
+  completes plane i - 1's (its outputs in intervals i - 1 and i), which the transposed
+  resize takes back to low resolution."""
+  costs, run_max, run_sum, disp = residuals
+  b, n, h, w = costs.shape
+  fold = StreamingFold(n, max_disp, height, width)
+  resize = lambda plane: _resize_plane(plane, height, width)
+  resize_t = jax.linear_transpose(resize, jax.ShapeDtypeStruct((b, h, w), costs.dtype))
+  planes = jnp.moveaxis(costs, 1, 0)
+  scale = g / run_sum
+
+  def body(carry, tap):
+    low, pending = carry
+    plane, i = tap
+    high = resize(plane)
+    g_low, g_high = fold.cotangents(low, high, i, run_max, scale, disp)
+    return (high, g_high), resize_t(pending + g_low)[0]
+
+  zeros = jnp.zeros((b, height, width), costs.dtype)
+  (_, pending), g_planes = jax.lax.scan(body, (resize(planes[0]), zeros),
+                                        (planes[1:], jnp.arange(1, n)))
+  g_planes = jnp.concatenate([g_planes, resize_t(pending)[0][None]], 0)
+  return (jnp.moveaxis(g_planes, 0, 1),)
+
+
+_streaming.defvjp(_streaming_fwd, _streaming_bwd)
 
 
 def regress(costs, max_disp, height, width, mode):

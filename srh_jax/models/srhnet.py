@@ -46,12 +46,15 @@ class SRHNet(nn.Module):
   aggregation: "srh" (the paper), "stacked_gru" or "cnn3d" (the two ablation baselines).
   remat: "none", "step" or "nested" rematerialisation of the recurrent sweep (training
     memory O(D), O(D) with smaller states, or about O(sqrt(D))); no effect on "cnn3d".
+  remat_features: rematerialise the feature extractor's blocks in the backward pass
+    (training keeps their inputs only; one more forward of the features).
   regression: "volume" (the release) or "streaming" (same result, O(H * W) memory).
   dtype: compute dtype of the features and the aggregation; regression runs in float32.
   """
   max_disp: int = 192
   aggregation: str = "srh"
   remat: str = "step"
+  remat_features: bool = False
   regression: str = "volume"
   dtype: Any = jnp.float32
 
@@ -61,7 +64,7 @@ class SRHNet(nn.Module):
                                   ("regression", self.regression, regression.MODES)):
       if value not in allowed:
         raise ValueError(f"SRHNet.{field} must be one of {allowed}, got {value!r}")
-    self.feature = features.FeatureExtractor(self.dtype)
+    self.feature = features.FeatureExtractor(self.dtype, self.remat_features)
     self.aggregator = {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep,
                        "cnn3d": aggregation.Hourglass3D}[self.aggregation](self.dtype)
 

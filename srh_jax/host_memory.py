@@ -1,0 +1,26 @@
+"""Host memory of compiled programs on CPU: XLA's memory-optimised scheduler and heap trimming.
+
+  jax.jit(step, compiler_options=host_memory.CPU_MEMORY_SCHEDULER)
+  compiled = jax.jit(step).lower(*args).compile(); host_memory.release_freed_heap()
+
+XLA:CPU drops optimization barriers before scheduling, so its default scheduler may hoist a
+backward pass's rematerialised forward and its operand transposes (which need only primal
+values) into the forward pass, where they stay live; the memory-optimised scheduler does not
+(a 256x512 training step: 1.26 -> 0.77 GiB of buffers; docs/benchmarks.md).
+"""
+
+import ctypes
+
+CPU_MEMORY_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+
+
+def release_freed_heap():
+  """Hands the heap that glibc's malloc keeps after frees back to the OS (malloc_trim).
+
+  Compiling a 256x512 training step frees about half a GiB that glibc would keep resident;
+  trimmed before the first run, the run's buffers do not add to the compile's peak. A no-op
+  without glibc.
+  """
+  libc = ctypes.CDLL(None)
+  if hasattr(libc, "malloc_trim"):
+    libc.malloc_trim(0)

@@ -111,7 +111,8 @@ def compile_pass(fn, args, mode):
   on CPU (XLA's memory-optimised scheduler; the freed heap handed back after compiling)."""
   if mode != "train":
     return jax.jit(fn).lower(*args).compile()
-  compiled = jax.jit(fn, compiler_options=host_memory.CPU_MEMORY_SCHEDULER).lower(*args).compile()
+  options = host_memory.CPU_MEMORY_SCHEDULER if jax.default_backend() == "cpu" else None
+  compiled = jax.jit(fn, compiler_options=options).lower(*args).compile()
   host_memory.release_freed_heap()
   return compiled
 

@@ -21,7 +21,9 @@ def get_config():
   config.model.aggregation = "srh"  # "srh", "stacked_gru" or "cnn3d"
   config.model.remat = "step"  # "none", "step" or "nested"
   config.model.remat_features = False  # also rematerialise the feature extractor's blocks
-  config.model.regression = "volume"  # "volume" or "streaming"
+  # "streaming" (the default) or "volume": the same soft-argmin (within 1e-3 px, and its
+  # gradient), without the (D + 1) x H x W volume in evaluation or training.
+  config.model.regression = "streaming"
   config.model.dtype = "float32"  # "float32" or "bfloat16"
 
   # Data: which dataset, where it lives, augmentation (srh_jax.data.datasets).

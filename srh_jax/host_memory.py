@@ -6,10 +6,11 @@
 XLA:CPU drops optimization barriers before scheduling, so its default scheduler may hoist a
 backward pass's rematerialised forward and its operand transposes (which need only primal
 values) into the forward pass, where they stay live; the memory-optimised scheduler does not
-(a 256x512 training step: 1.26 -> 0.77 GiB of buffers; docs/benchmarks.md).
+(a 256x512 training step: 1.23 -> 0.75 GiB of buffers; docs/benchmarks.md).
 """
 
 import ctypes
+import sys
 
 CPU_MEMORY_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 
@@ -19,8 +20,13 @@ def release_freed_heap():
 
   Compiling a 256x512 training step frees about half a GiB that glibc would keep resident;
   trimmed before the first run, the run's buffers do not add to the compile's peak. A no-op
-  without glibc.
+  off Linux and without glibc.
   """
-  libc = ctypes.CDLL(None)
-  if hasattr(libc, "malloc_trim"):
+  if not sys.platform.startswith("linux"):
+    return
+  try:
+    libc = ctypes.CDLL(None)
+  except OSError:
+    return
+  if hasattr(libc, "malloc_trim"):  # glibc; musl has none
     libc.malloc_trim(0)

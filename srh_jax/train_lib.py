@@ -429,6 +429,7 @@ def train_and_evaluate(config, workdir):
                config.batch_size)
 
   last_saved = ckpt.latest_step()
+  compiled_step = None  # programs.train_step, compiled for this run's state and batch
   pending = []  # device metrics of the steps since the last log
   with _StopRequest() as stop, tqdm.tqdm(total=total_steps, initial=start_step, unit="step",
                                          disable=not (config.progress_bar and is_chief)) as bar:
@@ -437,12 +438,12 @@ def train_and_evaluate(config, workdir):
     try:
       while step < total_steps and stop.signal is None:
         batch = sharding.shard_batch(next(iterator), mesh)
-        if step == start_step:
-          # Compiled here (the call below reuses it) so that the compiler's freed heap goes
-          # back to the OS before the step's buffers are allocated.
-          programs.train_step.lower(state, batch).compile()
+        if compiled_step is None:
+          # Compiled ahead of its first run, so that the compiler's freed heap goes back to
+          # the OS before the step's buffers are allocated.
+          compiled_step = programs.train_step.lower(state, batch).compile()
           host_memory.release_freed_heap()
-        state, metrics = programs.train_step(state, batch)
+        state, metrics = compiled_step(state, batch)
         if pending:
           # At most one step in flight ahead of the host: the bar's rate is true and a signal is
           # answered within about two steps.

@@ -191,6 +191,15 @@ def test_rematerialised_features_give_the_same_outputs_statistics_and_gradients(
         mutable=["batch_stats"])
     return jnp.sum(out * jnp.cos(out)), (out, updates["batch_stats"])
 
+  # One remat per first convolution and residual block (3 + 3 + 16 + 3 + 3), none without.
+  remats = lambda fn, *args: str(jax.make_jaxpr(fn)(*args)).count("remat2[")
+  assert remats(lambda p: loss(p, False)[0], feature_vars["params"]) == 0
+  assert remats(lambda p: loss(p, True)[0], feature_vars["params"]) == 28
+  # SRHNet passes the option on to both views' extractors.
+  train_apply = lambda remat: lambda v: srhnet.SRHNet(max_disp=16, remat_features=remat).apply(
+      v, left, left, train=True, mutable=["batch_stats"])
+  assert remats(train_apply(True), variables) - remats(train_apply(False), variables) == 56
+
   results = {remat: jax.jit(jax.value_and_grad(lambda p, r=remat: loss(p, r), has_aux=True))(
       feature_vars["params"]) for remat in (False, True)}
   (value, (out, stats)), grads = results[False]

@@ -59,8 +59,8 @@ def test_streaming_gradient_equals_volume_gradient(max_disp, n, batch, sharp):
   # the dense resize and softmax. A random cotangent weighs every pixel differently.
   rng = np.random.default_rng(n)
   costs = rng.normal(size=(batch, n, 4, 6))
-  if sharp:  # nearly one-hot softmax: exp(-u - M) must stay finite and exact at its peak
-    costs[:, n // 2, 1:3] = -60.0
+  if sharp:  # one-hot softmax: exp(200) overflows float32 unless taken relative to the max
+    costs[:, n // 2, 1:3] = -200.0
   costs = jnp.asarray(costs, jnp.float32)
   g = jnp.asarray(rng.normal(size=(batch, 16, 24)), jnp.float32)
   d_vol, vjp_vol = jax.vjp(lambda c: regression.volume(c, max_disp, 16, 24), costs)
@@ -69,3 +69,12 @@ def test_streaming_gradient_equals_volume_gradient(max_disp, n, batch, sharp):
   np.testing.assert_allclose(np.asarray(d_stream), np.asarray(d_vol), atol=1e-3)
   assert np.all(np.isfinite(np.asarray(g_stream)))
   np.testing.assert_allclose(np.asarray(g_stream), np.asarray(g_vol), rtol=1e-3, atol=1e-4)
+
+
+def test_streaming_gradient_keeps_no_full_resolution_plane_per_disparity():
+  # Autodiff of the forward scan would keep its 4 carried (B, H, W) planes for each of the 49
+  # planes (about 200 planes of buffers); the written-out gradient recomputes them.
+  costs = jnp.zeros((1, 49, 16, 32), jnp.float32)
+  grad = jax.jit(jax.grad(lambda c: jnp.sum(regression.streaming(c, 192, 64, 128))))
+  temp = grad.lower(costs).compile().memory_analysis().temp_size_in_bytes
+  assert temp < 40 * 64 * 128 * 4

@@ -86,7 +86,8 @@ class StreamingFold:
   and folds the output planes between planes i - 1 and i into the running max, sum of
   exp and sum of k * exp; `result(carry)` is the disparity. `streaming` scans it over a
   stacked volume; the recurrent sweep feeds it each cost map as it is produced, so the
-  (B, n, h, w) stack never exists either.
+  (B, n, h, w) stack never exists either. `cotangents` is the gradient of one interval's
+  outputs, for `streaming`'s backward pass.
   """
 
   def __init__(self, num_planes, max_disp, height, width):
@@ -96,7 +97,8 @@ class StreamingFold:
     self.ks, self.ws, self.valid = _interval_taps(num_planes, max_disp + 1)
 
   def init(self, batch, dtype=jnp.float32):
-    # A finite start keeps the gradient of exp(run_max - new_max) free of inf * 0.
+    # A finite start: exp(run_max - new_max) of -inf - (-inf) would be NaN while every slot
+    # so far was unused.
     full = lambda v: jnp.full((batch, self.height, self.width), v, dtype)
     return full(-1e30), full(0), full(0), full(0)
 
@@ -109,7 +111,7 @@ class StreamingFold:
     w = jnp.asarray(self.ws, plane.dtype)[j]
     ok = jnp.asarray(self.valid)[j] & (i > 0)
     for slot in range(self.ks.shape[1]):
-      # Unused slots change nothing; the inner where keeps their exp (and its gradient) finite.
+      # Unused slots change nothing; the inner where keeps their exp finite.
       value = jnp.where(ok[slot], -((1 - w[slot]) * low + w[slot] * high), run_max)
       new_max = jnp.maximum(run_max, value)
       scale = jnp.exp(run_max - new_max)
@@ -120,7 +122,8 @@ class StreamingFold:
   def cotangents(self, low, high, i, run_max, scale, disp):
     """The gradients on planes i - 1 (low) and i (high, both resized) of the disparity
     through interval i's output planes (i >= 1), given the final running max M, scale =
-    g / S (g the disparity's cotangent, S the final sum of exp) and the disparity d."""
+    g / S (g the disparity's cotangent, S the final sum of exp) and the disparity d.
+    All (B, H, W); returns (g_low, g_high), (B, H, W) each."""
     j = i - 1
     k = jnp.asarray(self.ks, low.dtype)[j]
     w = jnp.asarray(self.ws, low.dtype)[j]
@@ -144,7 +147,8 @@ def streaming(costs, max_disp, height, width):
 
   A scan of `StreamingFold` over the n low-resolution planes. Its gradient (`_streaming_bwd`)
   is a second scan that recomputes each interval's planes from the final softmax maximum and
-  sum, so training keeps no per-plane state either.
+  sum, so training keeps no per-plane state either. (A custom VJP: reverse mode only, no
+  jvp / jacfwd.)
   """
   if costs.shape[1] < 2:
     return volume(costs, max_disp, height, width)
@@ -153,10 +157,13 @@ def streaming(costs, max_disp, height, width):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
 def _streaming(costs, max_disp, height, width):
+  """`streaming` for n >= 2 planes, with the gradient of `_streaming_bwd`."""
   return _streaming_fwd(costs, max_disp, height, width)[0]
 
 
 def _streaming_fwd(costs, max_disp, height, width):
+  """The fold scanned over the planes: the disparity, and as residuals the costs and the
+  final running max, sum of exp and disparity ((B, H, W) each)."""
   b, n = costs.shape[:2]
   fold = StreamingFold(n, max_disp, height, width)
   body = lambda carry, tap: (fold.update(carry, *tap), None)

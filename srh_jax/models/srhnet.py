@@ -64,7 +64,7 @@ class SRHNet(nn.Module):
                                   ("regression", self.regression, regression.MODES)):
       if value not in allowed:
         raise ValueError(f"SRHNet.{field} must be one of {allowed}, got {value!r}")
-    self.feature = features.FeatureExtractor(self.dtype, self.remat_features)
+    self.feature = features.FeatureExtractor(dtype=self.dtype, remat=self.remat_features)
     self.aggregator = {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep,
                        "cnn3d": aggregation.Hourglass3D}[self.aggregation](self.dtype)
 

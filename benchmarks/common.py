@@ -111,10 +111,8 @@ def compile_pass(fn, args, mode):
   on CPU (XLA's memory-optimised scheduler; the freed heap handed back after compiling)."""
   if mode != "train":
     return jax.jit(fn).lower(*args).compile()
-  options = host_memory.CPU_MEMORY_SCHEDULER if jax.default_backend() == "cpu" else None
-  compiled = jax.jit(fn, compiler_options=options).lower(*args).compile()
-  host_memory.release_freed_heap()
-  return compiled
+  options = host_memory.scheduler_options(jax.default_backend())
+  return host_memory.compile_and_release_heap(jax.jit(fn, compiler_options=options), *args)
 
 
 def memory_analysis(compiled):

@@ -109,10 +109,7 @@ def _load_records(path):
   if not os.path.exists(path):
     return {}
   with open(path) as f:
-    records = json.load(f)["records"]
-  for r in records:  # written before the option existed
-    r.setdefault("remat_features", False)
-  return {_key(r): r for r in records}
+    return {_key(r): r for r in json.load(f)["records"]}
 
 
 def _save(path, record, machine):

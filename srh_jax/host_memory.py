@@ -1,7 +1,7 @@
 """Host memory of compiled programs on CPU: XLA's memory-optimised scheduler and heap trimming.
 
-  jax.jit(step, compiler_options=host_memory.CPU_MEMORY_SCHEDULER)
-  compiled = jax.jit(step).lower(*args).compile(); host_memory.release_freed_heap()
+  step = jax.jit(step, compiler_options=host_memory.scheduler_options(platform))
+  compiled = host_memory.compile_and_release_heap(step, *args)
 
 XLA:CPU drops optimization barriers before scheduling, so its default scheduler may hoist a
 backward pass's rematerialised forward and its operand transposes (which need only primal
@@ -13,6 +13,18 @@ import ctypes
 import sys
 
 CPU_MEMORY_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+
+
+def scheduler_options(platform):
+  """The compiler options of a training step on `platform` ("cpu", "gpu", ...)."""
+  return CPU_MEMORY_SCHEDULER if platform == "cpu" else None
+
+
+def compile_and_release_heap(jitted, *args):
+  """`jitted` compiled for `args` ahead of its first run, then `release_freed_heap()`."""
+  compiled = jitted.lower(*args).compile()
+  release_freed_heap()
+  return compiled
 
 
 def release_freed_heap():

@@ -228,8 +228,8 @@ def _build_programs(setup):
                                    image_size=setup.crop_size), out_shardings=replicated)
   step_fn = functools.partial(train_step, model=model, tx=tx, schedule=schedule,
                               max_disp=setup.max_disp, loss_weights=setup.loss_weights)
-  on_cpu = setup.mesh.devices.flat[0].platform == "cpu"
-  options = host_memory.CPU_MEMORY_SCHEDULER if setup.cpu_memory_scheduler and on_cpu else None
+  platform = setup.mesh.devices.flat[0].platform
+  options = host_memory.scheduler_options(platform) if setup.cpu_memory_scheduler else None
   step_fn = jax.jit(step_fn, in_shardings=(replicated, sharding.batch_sharding(setup.mesh)),
                     out_shardings=(replicated, replicated), donate_argnums=0,
                     compiler_options=options)
@@ -441,8 +441,7 @@ def train_and_evaluate(config, workdir):
         if compiled_step is None:
           # Compiled ahead of its first run, so that the compiler's freed heap goes back to
           # the OS before the step's buffers are allocated.
-          compiled_step = programs.train_step.lower(state, batch).compile()
-          host_memory.release_freed_heap()
+          compiled_step = host_memory.compile_and_release_heap(programs.train_step, state, batch)
         state, metrics = compiled_step(state, batch)
         if pending:
           # At most one step in flight ahead of the host: the bar's rate is true and a signal is

@@ -102,14 +102,17 @@ class StreamingFold:
     full = lambda v: jnp.full((batch, self.height, self.width), v, dtype)
     return full(-1e30), full(0), full(0), full(0)
 
+  def _interval(self, j, dtype):
+    """Interval j's output indices, weights on its high plane and used slots, (m,) each."""
+    return (jnp.asarray(self.ks, dtype)[j], jnp.asarray(self.ws, dtype)[j],
+            jnp.asarray(self.valid)[j])
+
   def update(self, carry, plane, i):
     """Folds (B, h, w) plane i; at i = 0 it is only stored as the next interval's low end."""
     run_max, run_sum, run_dot, low = carry
     high = _resize_plane(plane, self.height, self.width)
-    j = jnp.maximum(i - 1, 0)
-    k = jnp.asarray(self.ks, plane.dtype)[j]
-    w = jnp.asarray(self.ws, plane.dtype)[j]
-    ok = jnp.asarray(self.valid)[j] & (i > 0)
+    k, w, ok = self._interval(jnp.maximum(i - 1, 0), plane.dtype)
+    ok = ok & (i > 0)
     for slot in range(self.ks.shape[1]):
       # Unused slots change nothing; the inner where keeps their exp finite.
       value = jnp.where(ok[slot], -((1 - w[slot]) * low + w[slot] * high), run_max)
@@ -124,10 +127,7 @@ class StreamingFold:
     through interval i's output planes (i >= 1), given the final running max M, scale =
     g / S (g the disparity's cotangent, S the final sum of exp) and the disparity d.
     All (B, H, W); returns (g_low, g_high), (B, H, W) each."""
-    j = i - 1
-    k = jnp.asarray(self.ks, low.dtype)[j]
-    w = jnp.asarray(self.ws, low.dtype)[j]
-    ok = jnp.asarray(self.valid)[j]
+    k, w, ok = self._interval(i - 1, low.dtype)
     g_low, g_high = jnp.zeros_like(low), jnp.zeros_like(high)
     for slot in range(self.ks.shape[1]):
       # d disp / d u_k = p_k (d - k); unused slots (ok False) contribute nothing.

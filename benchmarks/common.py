@@ -21,6 +21,7 @@ import numpy as np
 from srh_jax import host_memory
 from srh_jax.models import aggregation
 from srh_jax.models import cost
+from srh_jax.models import layers
 from srh_jax.models import srhnet
 
 # Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.
@@ -44,10 +45,10 @@ def csv(kind):
 
 
 def make_model(aggregation_name="srh", max_disp=192, regression_mode="volume", remat="step",
-               dtype="float32", remat_features=False):
+               dtype="float32", remat_features=False, conv_backend="auto"):
   return srhnet.SRHNet(max_disp=max_disp, aggregation=aggregation_name, remat=remat,
                        remat_features=remat_features, regression=regression_mode,
-                       dtype=DTYPES[dtype])
+                       dtype=DTYPES[dtype], conv_backend=conv_backend)
 
 
 def init_variables(model, seed=0):
@@ -154,8 +155,11 @@ def pass_flops(model, mode, batch, height, width, variables, compiled=None):
   forward step; for training the step's forward plus backward (jax.vjp), plus one
   more forward where the step is rematerialised (remat "step"). Returns None for
   remat "nested" (two nested loops) only. `compiled`, the pass already compiled, saves
-  compiling it again.
+  compiling it again. XLA's cost analysis does not see into custom calls, so the FLOPs
+  are those of the same pass on XLA's convolutions.
   """
+  if model.conv_backend != "xla":
+    model, compiled = model.clone(conv_backend="xla"), None
   if compiled is None:
     fn, args = pass_args(model, mode, batch, height, width, variables)
     compiled = compile_pass(fn, args, mode)
@@ -189,6 +193,15 @@ def pass_flops(model, mode, batch, height, width, variables, compiled=None):
   if model.remat == "step":
     body += flops_of(one_step, params, state, inputs)
   return total + (steps - 1) * body
+
+
+def with_conv_backend(fn, backend):
+  """`fn` traced under `layers.conv_backend(backend)` (for functions that do not go through
+  `SRHNet.__call__`, which sets it)."""
+  def wrapped(*args):
+    with layers.conv_backend(backend):
+      return fn(*args)
+  return wrapped
 
 
 def peak_rss_bytes():

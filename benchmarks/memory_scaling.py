@@ -27,8 +27,8 @@ import sys
 import time
 
 SIZES = "256x512,384x1248,544x960,1024x2048"
-KEY_FIELDS = ("aggregation", "mode", "regression", "remat", "remat_features", "max_disp", "size",
-              "dtype", "batch", "xla_flags")
+KEY_FIELDS = ("aggregation", "mode", "regression", "remat", "remat_features", "conv_backend",
+              "max_disp", "size", "dtype", "batch", "xla_flags")
 
 
 def worker(config, limit_gib, run_pass):
@@ -38,7 +38,8 @@ def worker(config, limit_gib, run_pass):
   from benchmarks import common
 
   model = common.make_model(config["aggregation"], config["max_disp"], config["regression"],
-                            config["remat"], config["dtype"], config["remat_features"])
+                            config["remat"], config["dtype"], config["remat_features"],
+                            config["conv_backend"])
   height, width = common.parse_size(config["size"])
   variables = common.init_variables(model)
   fn, args = common.pass_args(model, config["mode"], config["batch"], height, width, variables)
@@ -131,22 +132,28 @@ def _remat(record):
   return record["remat"] + (" + features" if record["remat_features"] else "")
 
 
+def _variant(record):
+  """The regression, and the convolutions where they are oneDNN's."""
+  return record["regression"] + (" / onednn" if record["conv_backend"] == "onednn" else "")
+
+
 def _gib(value):
   return "" if value is None else f"{value / 2 ** 30:.2f}"
 
 
 def markdown(records):
-  lines = ["| aggregation | mode | regression | remat | max_disp | size | XLA temp GiB | "
+  lines = ["| aggregation | mode | regression | remat | convolutions | max_disp | size | XLA temp GiB | "
            "XLA args GiB | XLA out GiB | XLA total GiB | peak RSS GiB | pass s | status | "
            "load |",
-           "|" + "---|" * 14]
-  order = lambda r: (r["aggregation"], r["mode"], r["regression"], _remat(r),
+           "|" + "---|" * 15]
+  order = lambda r: (r["aggregation"], r["mode"], r["regression"], _remat(r), r["conv_backend"],
                      [int(v) for v in r["size"].split("x")], r["max_disp"])
   for r in sorted(records, key=order):
     xla = r.get("xla", {})
     lines.append(
         f"| {r['aggregation']} | {r['mode']} | {r['regression']} | "
-        f"{_remat(r) if r['mode'] == 'train' else '-'} | {r['max_disp']} | {r['size']} | "
+        f"{_remat(r) if r['mode'] == 'train' else '-'} | {r['conv_backend']} | "
+        f"{r['max_disp']} | {r['size']} | "
         f"{_gib(xla.get('temp'))} | {_gib(xla.get('arguments'))} | {_gib(xla.get('outputs'))} | "
         f"{_gib(xla.get('total'))} | {_gib(r.get('peak_rss'))} | {r.get('pass_s', '')} | "
         f"{r.get('status', '')} | {r['load_before'][0]:.1f} |")
@@ -171,7 +178,7 @@ def plot(records, path_size, path_disp, plot_max_disp, plot_size, plot_train_siz
       value = r.get("xla", {}).get("total") if metric == "xla" else r.get("peak_rss")
       if r["mode"] != mode or value is None or not select(r):
         continue
-      label = f"{r['aggregation']} / {r['regression']}" + (
+      label = f"{r['aggregation']} / {_variant(r)}" + (
           f" / remat {_remat(r)}" if mode == "train" else "")
       groups.setdefault(label, []).append((xkey(r), value / 2 ** 30))
     for label, points in sorted(groups.items()):
@@ -217,6 +224,8 @@ def main():
   parser.add_argument("--remat", default="step", help="training rematerialisation")
   parser.add_argument("--remat_features", action="store_true",
                       help="training also rematerialises the feature extractor's blocks")
+  parser.add_argument("--conv_backend", default="xla", choices=("xla", "onednn"),
+                      help="where the 2-D convolutions run (srh_jax.models.layers.conv_backend)")
   parser.add_argument("--dtype", default="float32", choices=sorted(common.DTYPES))
   parser.add_argument("--batch", type=int, default=1)
   parser.add_argument("--xla_flags", default=os.environ.get("XLA_FLAGS", ""))
@@ -250,6 +259,7 @@ def main():
               config = {"aggregation": agg, "mode": mode, "regression": reg,
                         "remat": args.remat if mode == "train" else "none",
                         "remat_features": args.remat_features and mode == "train",
+                        "conv_backend": args.conv_backend,
                         "max_disp": max_disp, "size": size, "dtype": args.dtype,
                         "batch": args.batch, "xla_flags": args.xla_flags}
               record = measure(config, args)

@@ -8,7 +8,8 @@ rate of the same dtype is measured in the same run, and the pass's FLOP rate is 
 as a fraction of it. A training step is value_and_grad of the loss w.r.t. the
 parameters (no optimiser update). With --stages, the evaluation pass is also split into
 its stages (features, the first ConvGRU's cost-map convolution parts, one aggregation
-step times the number of steps, regression).
+step times the number of steps, regression). --conv_backend picks the convolutions (FLOPs
+are always counted on XLA's, whose cost analysis sees them).
 bfloat16 evaluation is compared with float32 on the same weights and images.
 
   PYTHONPATH=. python benchmarks/speed.py --sizes 256x512,384x1248 --dtypes float32,bfloat16
@@ -75,8 +76,9 @@ def stage_rows(model, height, width, variables, warmup, runs):
                                               model.regression), (costs,)))
   rows = []
   for name, count, fn, args in stages:
-    flops = common.flops_of(fn, *args)
-    wall, cpu = timed(jax.jit(fn), args, warmup, runs)
+    flops = common.flops_of(fn, *args)  # on XLA's convolutions, which it can count
+    wall, cpu = timed(jax.jit(common.with_conv_backend(fn, model.conv_backend)), args, warmup,
+                      runs)
     rows.append({"stage": name, "gflop": count * flops / 1e9, "wall_s": count * wall,
                  "cpu_s": count * cpu, "load": common.load_average()[0]})
   return rows
@@ -91,6 +93,8 @@ def main():
   parser.add_argument("--max_disp", type=int, default=192)
   parser.add_argument("--regression", default="volume")
   parser.add_argument("--remat", default="step", help="training rematerialisation")
+  parser.add_argument("--conv_backend", default="auto", choices=("auto", "xla", "onednn"),
+                      help="where the 2-D convolutions run (srh_jax.models.layers.conv_backend)")
   parser.add_argument("--batch", type=int, default=1)
   parser.add_argument("--train_sizes", default="256x512",
                       help="sizes of the training-step timings (a subset keeps runs short)")
@@ -107,7 +111,9 @@ def main():
   import jax
   import numpy as np
   from benchmarks import common
+  from srh_jax.models import layers
 
+  backend = layers.resolve_conv_backend(args.conv_backend)
   sizes = [common.parse_size(s) for s in args.sizes.split(",")]
   train_sizes = [common.parse_size(s) for s in args.train_sizes.split(",")]
   rows, stages, rates = [], [], {}
@@ -117,7 +123,7 @@ def main():
           f"{common.load_average()[0]:.1f})", flush=True)
   result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                time.gmtime()),
-            "xla_flags": args.xla_flags, "matmul_gflops": {k: v / 1e9 for k, v in rates.items()},
+            "xla_flags": args.xla_flags, "conv_backend": backend, "matmul_gflops": {k: v / 1e9 for k, v in rates.items()},
             "rows": rows, "stages": stages}
 
   def save():
@@ -130,7 +136,8 @@ def main():
 
   for agg in args.aggregations.split(","):
     for dtype in args.dtypes.split(","):
-      model = common.make_model(agg, args.max_disp, args.regression, args.remat, dtype)
+      model = common.make_model(agg, args.max_disp, args.regression, args.remat, dtype,
+                                conv_backend=backend)
       variables = common.init_variables(model)
       for mode in args.modes.split(","):
         for height, width in (sizes if mode == "eval" else train_sizes):
@@ -151,7 +158,8 @@ def main():
             row["gflops"] = flops / wall / 1e9
             row["fraction_of_matmul"] = flops / wall / rates[dtype]
           if mode == "eval" and dtype != "float32":
-            reference = common.make_model(agg, args.max_disp, args.regression, args.remat)
+            reference = common.make_model(agg, args.max_disp, args.regression, args.remat,
+                                          conv_backend=backend)
             d32 = jax.jit(common.eval_fn(reference))(*fargs)
             d16 = compiled(*fargs)
             row["mean_abs_diff_vs_float32_px"] = float(np.mean(np.abs(d32 - d16)))
@@ -181,7 +189,8 @@ def _row_text(row):
 
 
 def markdown(result):
-  lines = [f"{result['date']}, XLA_FLAGS='{result['xla_flags']}', dense matmul " + ", ".join(
+  lines = [f"{result['date']}, XLA_FLAGS='{result['xla_flags']}', convolutions "
+           f"{result['conv_backend']}, dense matmul " + ", ".join(
       f"{k} {v:.0f} GFLOP/s" for k, v in result["matmul_gflops"].items()), "",
            "| aggregation | dtype | mode | size | max_disp | median s | median CPU s | GFLOP | "
            "GFLOP/s | % of matmul | load (1 min) | mean abs diff vs fp32 (px) |",

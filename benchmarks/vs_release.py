@@ -6,7 +6,7 @@ runs on the CPU with random weights, its `.cuda()` calls made no-ops and its SPP
 `align_corners='False'` (a string, which current torch rejects) passed as the bool False,
 under torch.set_num_threads(--threads). Ours runs the same pass: evaluation at max_disp 192, or
 one training step (the 0.4 / 1.2 smooth-L1 loss of both heads and its gradient, no
-optimiser update) with remat "step".
+optimiser update) with remat "step", its convolutions oneDNN's or XLA's (--conv_backend).
 
 Each (mode, size) is measured --rounds times, alternating release and ours (which goes
 first alternates too), each time in a fresh process pinned to --threads cores: --warmup
@@ -75,7 +75,8 @@ def ours_worker(config):
   import resource
   import jax
   from benchmarks import common
-  model = common.make_model("srh", config["max_disp"], "streaming", "step")
+  model = common.make_model("srh", config["max_disp"], "streaming", "step",
+                            conv_backend=config["conv_backend"])
   variables = common.init_variables(model)
   fn, args = common.pass_args(model, config["mode"], 1, config["height"], config["width"],
                               variables)
@@ -145,7 +146,8 @@ def summary(rows):
 def markdown(result):
   setup = "".join(f", {k} {result[k]}" for k in ("rounds", "runs", "warmup") if k in result)
   lines = [f"{result['date']}, {result['machine']['cpu']}, {result['machine']['cores']} cores, "
-           f"threads {result['threads']}, max_disp {result['max_disp']}{setup}", ""]
+           f"threads {result['threads']}, max_disp {result['max_disp']}{setup}, ours with "
+           f"{result['conv_backend']} convolutions", ""]
   lines += summary(result["rows"]) + ["", "Each round (median of its runs):", ""]
   lines += ["| mode | size | round | release s | ours s | speed-up | release peak RSS GiB | "
             "ours peak RSS GiB | ours / release RSS | load (1 min) |", "|" + "---|" * 10]
@@ -173,6 +175,8 @@ def main():
   parser.add_argument("--train_sizes", default="256x512")
   parser.add_argument("--max_disp", type=int, default=192)
   parser.add_argument("--threads", type=int, default=2)
+  parser.add_argument("--conv_backend", default="onednn", choices=("xla", "onednn"),
+                      help="where our 2-D convolutions run (srh_jax.models.layers.conv_backend)")
   parser.add_argument("--rounds", type=int, default=3)
   parser.add_argument("--runs", type=int, default=3)
   parser.add_argument("--warmup", type=int, default=1)
@@ -200,6 +204,7 @@ def main():
   result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                time.gmtime()),
             "threads": args.threads, "max_disp": args.max_disp, "rounds": args.rounds,
+            "conv_backend": args.conv_backend,
             "runs": args.runs, "warmup": args.warmup, "rows": []}
   for mode in args.modes.split(","):
     if mode not in ("eval", "train"):
@@ -209,6 +214,7 @@ def main():
       height, width = common.parse_size(size)
       config = {"mode": mode, "height": height, "width": width, "max_disp": args.max_disp,
                 "threads": args.threads, "runs": args.runs, "warmup": args.warmup,
+                "conv_backend": args.conv_backend,
                 "release_dir": os.path.abspath(args.release_dir)}
       for round_ in range(1, args.rounds + 1):
         row = {"mode": mode, "size": size, "round": round_,

@@ -25,6 +25,9 @@ def get_config():
   # gradient), without the (D + 1) x H x W volume in evaluation or training.
   config.model.regression = "streaming"
   config.model.dtype = "float32"  # "float32" or "bfloat16"
+  # Where the 2-D convolutions run: "auto" (oneDNN on one CPU device where its library builds,
+  # see srh_jax/kernels/onednn.py; XLA elsewhere), "xla" or "onednn". The same function.
+  config.model.conv_backend = "auto"
 
   # Data: which dataset, where it lives, augmentation (srh_jax.data.datasets).
   config.data = datasets.default_data_config()

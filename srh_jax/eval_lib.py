@@ -36,7 +36,8 @@ def model_options(config):
                      f"{config.model.dtype!r}")
   return {"aggregation": config.model.aggregation, "remat": config.model.remat,
           "remat_features": bool(config.model.remat_features),
-          "regression": config.model.regression, "dtype": DTYPES[config.model.dtype]}
+          "regression": config.model.regression, "dtype": DTYPES[config.model.dtype],
+          "conv_backend": config.model.conv_backend}
 
 
 def image_indices(num_available, num_images):

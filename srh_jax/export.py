@@ -52,13 +52,15 @@ def export(variables, height, width, max_disp, *, platforms=("cpu",), **model_op
   """Exports `evaluation_function` for a symbolic batch size.
 
   Args:
-    variables, height, width, max_disp, **model_options: as `evaluation_function`.
+    variables, height, width, max_disp, **model_options: as `evaluation_function`; the
+      convolutions are always XLA's (a file holding oneDNN calls would need this library).
     platforms: the platforms to lower for ("cpu", "cuda", "rocm", "tpu"); one file can
       hold several.
 
   Returns:
     the `jax.export.Exported`; `.serialize()` gives the bytes to store.
   """
+  model_options = dict(model_options, conv_backend="xla")
   fn = evaluation_function(variables, height, width, max_disp, **model_options)
   batch, = jax.export.symbolic_shape("b")
   image = jax.ShapeDtypeStruct((batch, height, width, 3), jnp.uint8)

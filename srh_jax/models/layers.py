@@ -5,6 +5,8 @@ gain), convolution biases uniform(+-1/sqrt(fan_in)), transposed convolutions
 Kaiming-uniform with a = sqrt(5) (PyTorch's default), norm scales 1 and offsets 0.
 """
 
+import contextlib
+import contextvars
 import functools
 import math
 from typing import Any, Sequence
@@ -13,6 +15,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from srh_jax.kernels import onednn
 
 conv_kernel_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
@@ -39,7 +43,44 @@ def _conv(x, kernel, stride, padding, dilation):
       rhs_dilation=(dilation,) * nd, dimension_numbers=_channels_last(nd))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+CONV_BACKENDS = ("auto", "xla", "onednn")
+_conv_backend = contextvars.ContextVar("conv_backend", default="xla")
+
+
+def resolve_conv_backend(name):
+  """The backend ("xla" or "onednn") that `conv_backend(name)` would use here.
+
+  "auto" is "onednn" where JAX runs on one CPU device and the oneDNN library builds
+  (`srh_jax.kernels.onednn`), else "xla"; "onednn" raises ValueError where it is unusable.
+  """
+  if name not in CONV_BACKENDS:
+    raise ValueError(f"conv backend must be one of {CONV_BACKENDS}, got {name!r}")
+  if name == "xla":
+    return name
+  if name == "auto" and (jax.default_backend() != "cpu" or jax.device_count() > 1):
+    return "xla"
+  reason = onednn.unavailable_reason()
+  if reason is None:
+    return "onednn"
+  if name == "onednn":
+    raise ValueError(f"conv backend 'onednn' is unusable here: {reason}")
+  return "xla"
+
+
+@contextlib.contextmanager
+def conv_backend(name):
+  """Within the block, `conv` runs 2-D float32 and bfloat16 convolutions on `name`.
+
+  Read when `conv` is traced; the choice is kept for its gradient. 3-D and mixed-dtype
+  convolutions always run on XLA.
+  """
+  token = _conv_backend.set(resolve_conv_backend(name))
+  try:
+    yield
+  finally:
+    _conv_backend.reset(token)
+
+
 def conv(x, kernel, stride=1, padding=1, dilation=1):
   """Convolution whose gradients are themselves plain channels-last convolutions.
 
@@ -48,7 +89,8 @@ def conv(x, kernel, stride=1, padding=1, dilation=1):
   its fast library form only outside loops: inside the disparity scan's backward pass they
   fall back to a generic loop nest and the training step runs about 15x slower. Here the
   backward pass transposes the operands itself, so both gradients are convolutions in the
-  forward's layout wherever they run.
+  forward's layout wherever they run. Under `conv_backend("onednn")` the 2-D ones and their
+  gradients run in oneDNN instead.
 
   Args:
     x: (B, *S, Cin).
@@ -58,15 +100,28 @@ def conv(x, kernel, stride=1, padding=1, dilation=1):
   Returns:
     (B, *O, Cout) with O = (S + 2 padding - dilation (K - 1) - 1) // stride + 1.
   """
+  backend = _conv_backend.get()
+  if backend == "onednn" and not onednn.supports(x, kernel):
+    backend = "xla"
+  return _conv_vjp(x, kernel, stride, padding, dilation, backend)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _conv_vjp(x, kernel, stride, padding, dilation, backend):
+  if backend == "onednn":
+    return onednn.conv(x, kernel, stride, padding, dilation)
   return _conv(x, kernel, stride, padding, dilation)
 
 
-def _conv_fwd(x, kernel, stride, padding, dilation):
-  return _conv(x, kernel, stride, padding, dilation), (x, kernel)
+def _conv_fwd(x, kernel, stride, padding, dilation, backend):
+  return _conv_vjp(x, kernel, stride, padding, dilation, backend), (x, kernel)
 
 
-def _conv_bwd(stride, padding, dilation, residuals, grad):
+def _conv_bwd(stride, padding, dilation, backend, residuals, grad):
   x, kernel = residuals
+  if backend == "onednn":
+    return (onednn.conv_backward_data(grad, kernel, x.shape, stride, padding, dilation),
+            onednn.conv_backward_weights(x, grad, kernel.shape, stride, padding, dilation))
   nd = kernel.ndim - 2
   ks, size, out = kernel.shape[:nd], x.shape[1:-1], grad.shape[1:-1]
   # Input rows the forward never reached (the stride's remainder) get no gradient.
@@ -91,7 +146,7 @@ def _conv_bwd(stride, padding, dilation, residuals, grad):
   return dx, jnp.moveaxis(dk, 0, nd)
 
 
-conv.defvjp(_conv_fwd, _conv_bwd)
+_conv_vjp.defvjp(_conv_fwd, _conv_bwd)
 
 
 class Conv(nn.Module):

@@ -1,0 +1,120 @@
+"""2-D convolutions through oneDNN on XLA:CPU: an XLA FFI library built on first use.
+
+XLA:CPU runs convolutions in YNNPACK, which reaches 100-150 GFLOP/s on this model's small
+1/4- to 1/16-scale maps on 2 cores; oneDNN (which PyTorch uses) runs the same float32
+convolutions 1.5-2x faster and their gradients about 3x faster, and it runs bfloat16 ones on
+the AMX units, which XLA:CPU does not reach (docs/benchmarks.md). `onednn_conv.cc` wraps
+oneDNN's forward, backward-data and backward-weights convolutions as FFI handlers;
+`srh_jax.models.layers.conv` calls them when the convolution backend is "onednn".
+
+Building needs a C++17 compiler (`$CXX`, default `c++`) and oneDNN's headers and library:
+Debian/Ubuntu `apt-get install libdnnl-dev`, or `ONEDNN_ROOT` set to a prefix holding
+include/ and lib/. The library is compiled once per source, jaxlib and oneDNN prefix into
+`$SRH_JAX_CACHE` (default ~/.cache/srh_jax) and loaded from there afterwards.
+"""
+
+import ctypes
+import functools
+import hashlib
+import os
+import pathlib
+import subprocess
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import jaxlib
+import numpy as np
+
+_SOURCE = pathlib.Path(__file__).with_name("onednn_conv.cc")
+# FFI target name -> the handler's symbol in the library.
+_TARGETS = {"srh_onednn_conv_fwd": "SrhOnednnConvFwd",
+            "srh_onednn_conv_bwd_data": "SrhOnednnConvBwdData",
+            "srh_onednn_conv_bwd_weights": "SrhOnednnConvBwdWeights"}
+DTYPES = (jnp.float32, jnp.bfloat16)
+
+
+def _build(path):
+  """Compiles `onednn_conv.cc` into the shared library `path` (atomically)."""
+  root = os.environ.get("ONEDNN_ROOT")
+  flags = [f"-I{jax.ffi.include_dir()}"]
+  if root:
+    flags += [f"-I{root}/include", f"-L{root}/lib", f"-Wl,-rpath,{root}/lib"]
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+    out = pathlib.Path(tmp) / path.name
+    cmd = [os.environ.get("CXX", "c++"), "-O2", "-std=c++17", "-shared", "-fPIC", "-w",
+           *flags, str(_SOURCE), "-o", str(out), "-ldnnl"]
+    try:
+      result = subprocess.run(cmd, capture_output=True, text=True)
+    except FileNotFoundError as e:
+      raise OSError(f"no C++ compiler {cmd[0]!r} to build {_SOURCE.name} (set $CXX)") from e
+    if result.returncode:
+      raise OSError(f"building {_SOURCE.name} failed ({' '.join(cmd)}):\n"
+                    f"{result.stderr[-2000:]}\noneDNN's headers and library are needed: "
+                    "`apt-get install libdnnl-dev`, or ONEDNN_ROOT=<prefix with include/, lib/>")
+    os.replace(out, path)
+
+
+@functools.cache
+def _library():
+  """Builds (once per source, jaxlib and ONEDNN_ROOT) and loads the library, registers its
+  FFI targets. Raises OSError when it cannot be built or loaded."""
+  key = hashlib.sha256(_SOURCE.read_bytes())
+  key.update(f"{jaxlib.__version__} {os.environ.get('ONEDNN_ROOT', '')}".encode())
+  cache = pathlib.Path(os.environ.get("SRH_JAX_CACHE", pathlib.Path.home() / ".cache/srh_jax"))
+  path = cache / f"srh_onednn_conv_{key.hexdigest()[:16]}.so"
+  if not path.exists():
+    _build(path)
+  library = ctypes.cdll.LoadLibrary(str(path))
+  for target, symbol in _TARGETS.items():
+    jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)),
+                                platform="cpu")
+  return library
+
+
+def unavailable_reason():
+  """None if the oneDNN convolutions can be used here, else why not (a message)."""
+  try:
+    _library()
+  except OSError as e:
+    return str(e)
+  return None
+
+
+def supports(x, kernel):
+  """Whether `conv` takes these operands: 2-D kernels, both float32 or both bfloat16."""
+  return kernel.ndim == 4 and x.dtype == kernel.dtype and any(x.dtype == d for d in DTYPES)
+
+
+def _call(target, shape, dtype, a, b, stride, padding, dilation):
+  _library()
+  geometry = {name: np.int64(value) for name, value in (
+      ("stride_h", stride), ("stride_w", stride), ("pad_top", padding), ("pad_bottom", padding),
+      ("pad_left", padding), ("pad_right", padding), ("dilation_h", dilation),
+      ("dilation_w", dilation))}
+  return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(shape, dtype),
+                          vmap_method="sequential")(a, b, **geometry)
+
+
+def conv(x, kernel, stride, padding, dilation):
+  """`jax.lax.conv_general_dilated` with PyTorch's integer geometry, channels-last.
+
+  x: (B, H, W, Cin); kernel: (KH, KW, Cin, Cout) of the same dtype -> (B, Ho, Wo, Cout).
+  """
+  out = [(n + 2 * padding - dilation * (k - 1) - 1) // stride + 1
+         for n, k in zip(x.shape[1:3], kernel.shape[:2])]
+  return _call("srh_onednn_conv_fwd", (x.shape[0], *out, kernel.shape[-1]), x.dtype, x, kernel,
+               stride, padding, dilation)
+
+
+def conv_backward_data(grad, kernel, x_shape, stride, padding, dilation):
+  """The gradient of `conv` with respect to x: (B, Ho, Wo, Cout) -> x_shape."""
+  return _call("srh_onednn_conv_bwd_data", tuple(x_shape), grad.dtype, grad, kernel, stride,
+               padding, dilation)
+
+
+def conv_backward_weights(x, grad, kernel_shape, stride, padding, dilation):
+  """The gradient of `conv` with respect to the kernel: -> kernel_shape."""
+  return _call("srh_onednn_conv_bwd_weights", tuple(kernel_shape), x.dtype, x, grad, stride,
+               padding, dilation)

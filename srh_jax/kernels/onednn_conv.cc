@@ -1,0 +1,211 @@
+// 2D convolutions on channels-last maps through oneDNN, as XLA FFI handlers for the CPU.
+//
+// Three handlers share one geometry (the forward convolution's strides, paddings and
+// dilations):
+//   srh_onednn_conv_fwd          x (B, H, W, Ci), w (KH, KW, Ci, Co) -> y (B, Ho, Wo, Co)
+//   srh_onednn_conv_bwd_data     dy (B, Ho, Wo, Co), w              -> dx (B, H, W, Ci)
+//   srh_onednn_conv_bwd_weights  x, dy                              -> dw (KH, KW, Ci, Co)
+// float32 or bfloat16, all operands of one type (bf16 accumulates in f32 inside oneDNN).
+// Dilations are PyTorch's (1 = none). Primitives are built once per shape and cached;
+// oneDNN may keep the weights in a blocked layout, so they are reordered on each call.
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "oneapi/dnnl/dnnl.hpp"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+using dnnl::memory;
+
+namespace {
+
+enum Kind : int64_t { kForward = 0, kBackwardData = 1, kBackwardWeights = 2 };
+
+struct Geometry {
+  int64_t stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right, dilation_h, dilation_w;
+};
+
+// One cached primitive and the reorder between the user's HWIO weights and its own.
+struct Plan {
+  dnnl::primitive conv;
+  memory::desc weights;      // the primitive's weights (or diff weights) layout
+  memory::desc user_weights; // HWIO
+  bool reorder;
+  dnnl::reorder weights_reorder;
+  size_t scratchpad_bytes;
+  memory::desc scratchpad;
+};
+
+dnnl::engine& Engine() {
+  static dnnl::engine engine(dnnl::engine::kind::cpu, 0);
+  return engine;
+}
+
+memory::dims Nchw(ffi::AnyBuffer::Dimensions d) { return {d[0], d[3], d[1], d[2]}; }
+memory::dims Oihw(ffi::AnyBuffer::Dimensions d) { return {d[3], d[2], d[0], d[1]}; }
+
+std::unique_ptr<Plan> MakePlan(Kind kind, memory::data_type type, const memory::dims& src,
+                               const memory::dims& wei, const memory::dims& dst,
+                               const Geometry& g) {
+  auto& eng = Engine();
+  memory::desc src_md(src, type, memory::format_tag::nhwc);
+  memory::desc dst_md(dst, type, memory::format_tag::nhwc);
+  memory::desc any_wei(wei, type, memory::format_tag::any);
+  memory::desc user_wei(wei, type, memory::format_tag::hwio);
+  memory::dims strides = {g.stride_h, g.stride_w};
+  memory::dims dilates = {g.dilation_h - 1, g.dilation_w - 1};
+  memory::dims pad_l = {g.pad_top, g.pad_left};
+  memory::dims pad_r = {g.pad_bottom, g.pad_right};
+  dnnl::primitive_attr attr;
+  attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+  auto algo = dnnl::algorithm::convolution_direct;
+  dnnl::convolution_forward::primitive_desc fwd(
+      dnnl::convolution_forward::desc(dnnl::prop_kind::forward_training, algo, src_md, any_wei,
+                                      dst_md, strides, dilates, pad_l, pad_r),
+      attr, eng);
+  auto plan = std::make_unique<Plan>();
+  plan->user_weights = user_wei;
+  if (kind == kForward) {
+    plan->conv = dnnl::convolution_forward(fwd);
+    plan->weights = fwd.weights_desc();
+    plan->scratchpad = fwd.scratchpad_desc();
+  } else if (kind == kBackwardData) {
+    dnnl::convolution_backward_data::primitive_desc bwd(
+        dnnl::convolution_backward_data::desc(algo, src_md, any_wei, dst_md, strides, dilates,
+                                              pad_l, pad_r),
+        attr, eng, fwd);
+    plan->conv = dnnl::convolution_backward_data(bwd);
+    plan->weights = bwd.weights_desc();
+    plan->scratchpad = bwd.scratchpad_desc();
+  } else {
+    dnnl::convolution_backward_weights::primitive_desc bwd(
+        dnnl::convolution_backward_weights::desc(algo, src_md, any_wei, dst_md, strides,
+                                                 dilates, pad_l, pad_r),
+        attr, eng, fwd);
+    plan->conv = dnnl::convolution_backward_weights(bwd);
+    plan->weights = bwd.diff_weights_desc();
+    plan->scratchpad = bwd.scratchpad_desc();
+  }
+  plan->scratchpad_bytes = plan->scratchpad.get_size();
+  plan->reorder = plan->weights != user_wei;
+  if (plan->reorder) {
+    // Forward and backward data read the user's weights; backward weights writes them.
+    plan->weights_reorder =
+        kind == kBackwardWeights
+            ? dnnl::reorder(dnnl::reorder::primitive_desc(eng, plan->weights, eng, user_wei))
+            : dnnl::reorder(dnnl::reorder::primitive_desc(eng, user_wei, eng, plan->weights));
+  }
+  return plan;
+}
+
+const Plan& GetPlan(Kind kind, memory::data_type type, const memory::dims& src,
+                    const memory::dims& wei, const memory::dims& dst, const Geometry& g) {
+  static std::mutex mutex;
+  static std::map<std::vector<int64_t>, std::unique_ptr<Plan>> plans;
+  std::vector<int64_t> key = {kind, static_cast<int64_t>(type), g.stride_h, g.stride_w,
+                              g.pad_top, g.pad_bottom, g.pad_left, g.pad_right, g.dilation_h,
+                              g.dilation_w};
+  for (const auto* dims : {&src, &wei, &dst}) key.insert(key.end(), dims->begin(), dims->end());
+  std::lock_guard<std::mutex> lock(mutex);
+  auto& plan = plans[key];
+  if (!plan) plan = MakePlan(kind, type, src, wei, dst, g);
+  return *plan;
+}
+
+ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::AnyBuffer> out,
+               Geometry g) {
+  memory::data_type type;
+  auto element = a.element_type();
+  if (element == ffi::DataType::F32) {
+    type = memory::data_type::f32;
+  } else if (element == ffi::DataType::BF16) {
+    type = memory::data_type::bf16;
+  } else {
+    return ffi::Error::InvalidArgument("srh onednn conv: only float32 and bfloat16");
+  }
+  if (b.element_type() != element || out->element_type() != element ||
+      a.dimensions().size() != 4 || b.dimensions().size() != 4 ||
+      out->dimensions().size() != 4) {
+    return ffi::Error::InvalidArgument("srh onednn conv: 4-D operands of one type expected");
+  }
+  // Operands by role: (src, weights, dst) buffers and their dims.
+  ffi::AnyBuffer::Dimensions src_d, wei_d, dst_d;
+  void *src, *wei, *dst;
+  if (kind == kForward) {
+    src_d = a.dimensions(), wei_d = b.dimensions(), dst_d = out->dimensions();
+    src = a.untyped_data(), wei = b.untyped_data(), dst = out->untyped_data();
+  } else if (kind == kBackwardData) {
+    dst_d = a.dimensions(), wei_d = b.dimensions(), src_d = out->dimensions();
+    dst = a.untyped_data(), wei = b.untyped_data(), src = out->untyped_data();
+  } else {
+    src_d = a.dimensions(), dst_d = b.dimensions(), wei_d = out->dimensions();
+    src = a.untyped_data(), dst = b.untyped_data(), wei = out->untyped_data();
+  }
+  try {
+    const Plan& plan = GetPlan(kind, type, Nchw(src_d), Oihw(wei_d), Nchw(dst_d), g);
+    auto& eng = Engine();
+    thread_local dnnl::stream stream(eng);
+    thread_local std::vector<char> scratch, blocked;
+    if (scratch.size() < plan.scratchpad_bytes) scratch.resize(plan.scratchpad_bytes);
+    memory src_m(memory::desc(Nchw(src_d), type, memory::format_tag::nhwc), eng, src);
+    memory dst_m(memory::desc(Nchw(dst_d), type, memory::format_tag::nhwc), eng, dst);
+    memory user_w(plan.user_weights, eng, wei);
+    memory wei_m = user_w;
+    if (plan.reorder) {
+      if (blocked.size() < plan.weights.get_size()) blocked.resize(plan.weights.get_size());
+      wei_m = memory(plan.weights, eng, blocked.data());
+      if (kind != kBackwardWeights) plan.weights_reorder.execute(stream, user_w, wei_m);
+    }
+    memory scratch_m(plan.scratchpad, eng, scratch.data());
+    if (kind == kForward) {
+      plan.conv.execute(stream, {{DNNL_ARG_SRC, src_m}, {DNNL_ARG_WEIGHTS, wei_m},
+                                 {DNNL_ARG_DST, dst_m}, {DNNL_ARG_SCRATCHPAD, scratch_m}});
+    } else if (kind == kBackwardData) {
+      plan.conv.execute(stream, {{DNNL_ARG_DIFF_SRC, src_m}, {DNNL_ARG_WEIGHTS, wei_m},
+                                 {DNNL_ARG_DIFF_DST, dst_m}, {DNNL_ARG_SCRATCHPAD, scratch_m}});
+    } else {
+      plan.conv.execute(stream, {{DNNL_ARG_SRC, src_m}, {DNNL_ARG_DIFF_WEIGHTS, wei_m},
+                                 {DNNL_ARG_DIFF_DST, dst_m}, {DNNL_ARG_SCRATCHPAD, scratch_m}});
+      if (plan.reorder) plan.weights_reorder.execute(stream, wei_m, user_w);
+    }
+    stream.wait();
+  } catch (const dnnl::error& e) {
+    return ffi::Error::Internal(std::string("srh onednn conv: ") + e.what());
+  }
+  return ffi::Error::Success();
+}
+
+template <Kind kind>
+ffi::Error Handler(ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::AnyBuffer> out,
+                   int64_t stride_h, int64_t stride_w, int64_t pad_top, int64_t pad_bottom,
+                   int64_t pad_left, int64_t pad_right, int64_t dilation_h,
+                   int64_t dilation_w) {
+  return Run(kind, a, b, out,
+             {stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right, dilation_h,
+              dilation_w});
+}
+
+}  // namespace
+
+#define SRH_BIND()                                                                       \
+  ffi::Ffi::Bind()                                                                       \
+      .Arg<ffi::AnyBuffer>()                                                             \
+      .Arg<ffi::AnyBuffer>()                                                             \
+      .Ret<ffi::AnyBuffer>()                                                             \
+      .Attr<int64_t>("stride_h")                                                         \
+      .Attr<int64_t>("stride_w")                                                         \
+      .Attr<int64_t>("pad_top")                                                          \
+      .Attr<int64_t>("pad_bottom")                                                       \
+      .Attr<int64_t>("pad_left")                                                         \
+      .Attr<int64_t>("pad_right")                                                        \
+      .Attr<int64_t>("dilation_h")                                                       \
+      .Attr<int64_t>("dilation_w")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SrhOnednnConvFwd, Handler<kForward>, SRH_BIND());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SrhOnednnConvBwdData, Handler<kBackwardData>, SRH_BIND());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SrhOnednnConvBwdWeights, Handler<kBackwardWeights>, SRH_BIND());

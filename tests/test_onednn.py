@@ -1,0 +1,135 @@
+"""The oneDNN convolution backend against XLA's convolutions and JAX's own gradients.
+
+The tests that run oneDNN skip where its library cannot be built (no compiler, no
+libdnnl-dev), unless SRH_REQUIRE_ONEDNN is set (CI sets it), where they fail instead.
+"""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from srh_jax.kernels import onednn
+from srh_jax.models import aggregation
+from srh_jax.models import cost
+from srh_jax.models import layers
+from srh_jax.models import srhnet
+
+_REASON = onednn.unavailable_reason()
+if _REASON and os.environ.get("SRH_REQUIRE_ONEDNN"):
+  raise RuntimeError(f"SRH_REQUIRE_ONEDNN is set but oneDNN is unusable: {_REASON}")
+needs_onednn = pytest.mark.skipif(_REASON is not None, reason=f"oneDNN unusable: {_REASON}")
+
+
+def _lax_conv(x, kernel, stride, padding, dilation):
+  return jax.lax.conv_general_dilated(
+      x, kernel, (stride, stride), [(padding, padding)] * 2, rhs_dilation=(dilation, dilation),
+      dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@needs_onednn
+@pytest.mark.parametrize("k,stride,padding,dilation,h,w", [
+    (3, 1, 1, 1, 9, 13), (3, 2, 1, 1, 10, 13), (3, 2, 1, 1, 11, 12), (3, 1, 2, 2, 12, 12),
+    (3, 1, 0, 1, 8, 8), (1, 1, 0, 1, 7, 9), (5, 3, 2, 1, 11, 10)])
+def test_conv_and_gradients_match_lax(k, stride, padding, dilation, h, w):
+  # Reference: lax's convolution and JAX's own differentiation of it (not our VJP).
+  rng = np.random.default_rng(k * 100 + h)
+  x = jnp.asarray(rng.normal(size=(2, h, w, 5)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(k, k, 5, 6)), jnp.float32)
+  want, want_vjp = jax.vjp(lambda a, b: _lax_conv(a, b, stride, padding, dilation), x, kernel)
+
+  def ours(a, b):
+    with layers.conv_backend("onednn"):
+      return layers.conv(a, b, stride, padding, dilation)
+
+  got, got_vjp = jax.vjp(ours, x, kernel)
+  assert "srh_onednn_conv_fwd" in jax.jit(ours).lower(x, kernel).as_text()
+  g = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+  for a, b in zip(jax.jit(got_vjp)(g), want_vjp(g)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+@needs_onednn
+def test_bfloat16_conv_matches_float32_conv_of_the_same_values():
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=(1, 16, 24, 32)), jnp.bfloat16)
+  kernel = jnp.asarray(rng.normal(size=(3, 3, 32, 16)) * 0.1, jnp.bfloat16)
+  with layers.conv_backend("onednn"):
+    got = jax.jit(layers.conv)(x, kernel)
+  want = _lax_conv(x.astype(jnp.float32), kernel.astype(jnp.float32), 1, 1, 1)
+  assert got.dtype == jnp.bfloat16
+  # Products of bfloat16 values are exact in float32; only the bfloat16 output rounds.
+  np.testing.assert_allclose(got.astype(jnp.float32), want, rtol=1e-2, atol=1e-2)
+
+
+@needs_onednn
+def test_rematerialised_sweep_gradients_match_xla():
+  # The SRH step scanned with per-step remat (as in training): outputs and gradients with
+  # respect to the parameters and both feature maps, oneDNN against XLA.
+  rng = np.random.default_rng(1)
+  fl = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
+  fr = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
+  step, steps = aggregation.SRHStep(), 5
+  padded = cost.pad_right_features(fr, steps)
+  params = step.init(jax.random.key(0), step.initial_state(fl), cost.cost_map(fl, padded, 0),
+                     True)
+  weights = jnp.asarray(rng.normal(size=(steps, 2, 1, 8, 12)), jnp.float32)
+
+  def loss(p, fl, fr, backend):
+    with layers.conv_backend(backend):
+      padded = cost.pad_right_features(fr, steps)
+
+      def body(state, i):
+        state, outs = step.apply(p, state, cost.cost_map(fl, padded, i), True)
+        return state, jnp.stack(outs)
+
+      _, outs = jax.lax.scan(jax.checkpoint(body), step.initial_state(fl), jnp.arange(steps))
+      return jnp.sum(outs * weights)
+
+  grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)), static_argnums=3)
+  assert "srh_onednn_conv_bwd_weights" in grad.lower(params, fl, fr, "onednn").as_text()
+  (got_value, got), (want_value, want) = grad(params, fl, fr, "onednn"), grad(params, fl, fr,
+                                                                             "xla")
+  np.testing.assert_allclose(float(got_value), float(want_value), rtol=1e-5)
+  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+
+
+@needs_onednn
+def test_srhnet_disparity_is_the_same_on_both_backends():
+  rng = np.random.default_rng(2)
+  left = jnp.asarray(rng.normal(size=(1, 256, 256, 3)), jnp.float32)
+  right = jnp.roll(left, -3, axis=2)
+  models = {b: srhnet.SRHNet(max_disp=16, regression="streaming", conv_backend=b)
+            for b in ("xla", "onednn")}
+  variables = jax.jit(models["xla"].init)(jax.random.key(0), left, right)
+  texts = {b: jax.jit(m.apply).lower(variables, left, right).as_text() for b, m in models.items()}
+  assert "srh_onednn_conv_fwd" in texts["onednn"] and "srh_onednn" not in texts["xla"]
+  got, want = (jax.jit(models[b].apply)(variables, left, right) for b in ("onednn", "xla"))
+  np.testing.assert_allclose(got, want, atol=1e-3)
+
+
+def test_backend_choice_and_errors(monkeypatch):
+  with pytest.raises(ValueError, match="one of"):
+    layers.resolve_conv_backend("mkl")
+  with pytest.raises(ValueError, match="conv_backend must be one of"):
+    srhnet.SRHNet(conv_backend="mkl").init(jax.random.key(0), jnp.zeros((1, 256, 256, 3)),
+                                           jnp.zeros((1, 256, 256, 3)))
+  assert layers.resolve_conv_backend("xla") == "xla"
+  monkeypatch.setattr(onednn, "unavailable_reason", lambda: "no libdnnl here")
+  assert layers.resolve_conv_backend("auto") == "xla"
+  with pytest.raises(ValueError, match="unusable here: no libdnnl here"):
+    layers.resolve_conv_backend("onednn")
+  # 3-D convolutions (the cnn3d baseline) stay on XLA under the oneDNN backend.
+  assert not onednn.supports(jnp.zeros((1, 4, 4, 4, 2)), jnp.zeros((3, 3, 3, 2, 2)))
+  assert not onednn.supports(jnp.zeros((1, 4, 4, 2)), jnp.zeros((3, 3, 2, 2), jnp.bfloat16))
+
+
+def test_build_without_a_compiler_names_it(tmp_path, monkeypatch):
+  monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+  with pytest.raises(OSError, match="no C\\+\\+ compiler .*no-such-compiler"):
+    onednn._build(tmp_path / "lib.so")
+  assert not (tmp_path / "lib.so").exists()

@@ -1,4 +1,4 @@
-"""Two compilations of the same pass (--a, --b: conv backend and XLA scheduler), in one process.
+"""Two compilations of the same pass (--a, --b: convolutions, scheduler, feature remat), one process.
 
 Compiles the pass once per variant, prints XLA's buffer total of each, runs each once, then
 alternates them for --rounds rounds (the order flips every round) and prints each round's
@@ -9,6 +9,7 @@ wall times, the medians and the paired ratios. The variants:
   concurrency  XLA's convolutions, the concurrency-optimised scheduler
   onednn       oneDNN's 2-D convolutions (`srh_jax.kernels.onednn`), default scheduler
   onednn_memory  oneDNN's, memory-optimised scheduler (training as train.py runs it on CPU)
+  onednn_memory_features  the same, with the feature extractor rematerialised (remat_features)
 
   PYTHONPATH=. python benchmarks/ab.py --mode train --a memory --b onednn_memory --rounds 5
   PYTHONPATH=. python benchmarks/ab.py --mode eval --a default --b onednn --rounds 8
@@ -25,10 +26,12 @@ from benchmarks import common
 from srh_jax import host_memory
 
 _CONCURRENCY = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED"}
-# name -> (conv backend, compiler options)
-VARIANTS = {"default": ("xla", None), "memory": ("xla", host_memory.CPU_MEMORY_SCHEDULER),
-            "concurrency": ("xla", _CONCURRENCY), "onednn": ("onednn", None),
-            "onednn_memory": ("onednn", host_memory.CPU_MEMORY_SCHEDULER)}
+_MEMORY = host_memory.CPU_MEMORY_SCHEDULER
+# name -> (conv backend, compiler options, remat_features)
+VARIANTS = {"default": ("xla", None, False), "memory": ("xla", _MEMORY, False),
+            "concurrency": ("xla", _CONCURRENCY, False), "onednn": ("onednn", None, False),
+            "onednn_memory": ("onednn", _MEMORY, False),
+            "onednn_memory_features": ("onednn", _MEMORY, True)}
 
 
 def main():
@@ -47,8 +50,9 @@ def main():
   remat = "step" if args.mode == "train" else "none"
   compiled, fargs = {}, None
   for name in (args.a, args.b):
-    backend, options = VARIANTS[name]
+    backend, options, remat_features = VARIANTS[name]
     model = common.make_model("srh", args.max_disp, args.regression, remat, args.dtype,
+                              remat_features=remat_features and args.mode == "train",
                               conv_backend=backend)
     fn, fargs = common.pass_args(model, args.mode, 1, height, width,
                                  common.init_variables(model))

@@ -6,7 +6,8 @@ runs on the CPU with random weights, its `.cuda()` calls made no-ops and its SPP
 `align_corners='False'` (a string, which current torch rejects) passed as the bool False,
 under torch.set_num_threads(--threads). Ours runs the same pass: evaluation at max_disp 192, or
 one training step (the 0.4 / 1.2 smooth-L1 loss of both heads and its gradient, no
-optimiser update) with remat "step", its convolutions oneDNN's or XLA's (--conv_backend).
+optimiser update) with remat "step" (and the features rematerialised unless
+--no-remat_features), its convolutions oneDNN's or XLA's (--conv_backend).
 
 Each (mode, size) is measured --rounds times, alternating release and ours (which goes
 first alternates too), each time in a fresh process pinned to --threads cores: --warmup
@@ -76,6 +77,7 @@ def ours_worker(config):
   import jax
   from benchmarks import common
   model = common.make_model("srh", config["max_disp"], "streaming", "step",
+                            remat_features=config["remat_features"] and config["mode"] == "train",
                             conv_backend=config["conv_backend"])
   variables = common.init_variables(model)
   fn, args = common.pass_args(model, config["mode"], 1, config["height"], config["width"],
@@ -147,7 +149,8 @@ def markdown(result):
   setup = "".join(f", {k} {result[k]}" for k in ("rounds", "runs", "warmup") if k in result)
   lines = [f"{result['date']}, {result['machine']['cpu']}, {result['machine']['cores']} cores, "
            f"threads {result['threads']}, max_disp {result['max_disp']}{setup}, ours with "
-           f"{result['conv_backend']} convolutions", ""]
+           f"{result['conv_backend']} convolutions"
+           f"{', training remat_features' if result['remat_features'] else ''}", ""]
   lines += summary(result["rows"]) + ["", "Each round (median of its runs):", ""]
   lines += ["| mode | size | round | release s | ours s | speed-up | release peak RSS GiB | "
             "ours peak RSS GiB | ours / release RSS | load (1 min) |", "|" + "---|" * 10]
@@ -177,6 +180,9 @@ def main():
   parser.add_argument("--threads", type=int, default=2)
   parser.add_argument("--conv_backend", default="onednn", choices=("xla", "onednn"),
                       help="where our 2-D convolutions run (srh_jax.models.layers.conv_backend)")
+  parser.add_argument("--remat_features", action=argparse.BooleanOptionalAction, default=True,
+                      help="our training step also rematerialises the features (the training "
+                      "config's default)")
   parser.add_argument("--rounds", type=int, default=3)
   parser.add_argument("--runs", type=int, default=3)
   parser.add_argument("--warmup", type=int, default=1)
@@ -204,7 +210,7 @@ def main():
   result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                time.gmtime()),
             "threads": args.threads, "max_disp": args.max_disp, "rounds": args.rounds,
-            "conv_backend": args.conv_backend,
+            "conv_backend": args.conv_backend, "remat_features": args.remat_features,
             "runs": args.runs, "warmup": args.warmup, "rows": []}
   for mode in args.modes.split(","):
     if mode not in ("eval", "train"):
@@ -214,7 +220,7 @@ def main():
       height, width = common.parse_size(size)
       config = {"mode": mode, "height": height, "width": width, "max_disp": args.max_disp,
                 "threads": args.threads, "runs": args.runs, "warmup": args.warmup,
-                "conv_backend": args.conv_backend,
+                "conv_backend": args.conv_backend, "remat_features": args.remat_features, "remat_features": args.remat_features,
                 "release_dir": os.path.abspath(args.release_dir)}
       for round_ in range(1, args.rounds + 1):
         row = {"mode": mode, "size": size, "round": round_,

@@ -20,7 +20,9 @@ def get_config():
   config.model = ml_collections.ConfigDict()
   config.model.aggregation = "srh"  # "srh", "stacked_gru" or "cnn3d"
   config.model.remat = "step"  # "none", "step" or "nested"
-  config.model.remat_features = False  # also rematerialise the feature extractor's blocks
+  # Also rematerialise the feature extractor's blocks: with oneDNN's convolutions 28% fewer
+  # buffer bytes for about 2% more time per step (docs/benchmarks.md).
+  config.model.remat_features = True
   # "streaming" (the default) or "volume": the same soft-argmin (within 1e-3 px, and its
   # gradient), without the (D + 1) x H x W volume in evaluation or training.
   config.model.regression = "streaming"

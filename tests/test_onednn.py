@@ -112,7 +112,7 @@ def test_srhnet_disparity_is_the_same_on_both_backends():
   np.testing.assert_allclose(got, want, atol=1e-3)
 
 
-def test_backend_choice_and_errors(monkeypatch):
+def test_backend_choice_and_errors(monkeypatch, caplog):
   with pytest.raises(ValueError, match="one of"):
     layers.resolve_conv_backend("mkl")
   with pytest.raises(ValueError, match="conv_backend must be one of"):
@@ -121,6 +121,7 @@ def test_backend_choice_and_errors(monkeypatch):
   assert layers.resolve_conv_backend("xla") == "xla"
   monkeypatch.setattr(onednn, "unavailable_reason", lambda: "no libdnnl here")
   assert layers.resolve_conv_backend("auto") == "xla"
+  assert "XLA's (slower) convolutions run: no libdnnl here" in caplog.text
   with pytest.raises(ValueError, match="unusable here: no libdnnl here"):
     layers.resolve_conv_backend("onednn")
   # 3-D convolutions (the cnn3d baseline) stay on XLA under the oneDNN backend.

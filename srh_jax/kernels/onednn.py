@@ -66,7 +66,10 @@ def _library():
   path = cache / f"srh_onednn_conv_{key.hexdigest()[:16]}.so"
   if not path.exists():
     _build(path)
-  library = ctypes.cdll.LoadLibrary(str(path))
+  try:
+    library = ctypes.cdll.LoadLibrary(str(path))
+  except OSError as e:
+    raise OSError(f"loading {path} failed ({e}); delete it to build it again") from e
   for target, symbol in _TARGETS.items():
     jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)),
                                 platform="cpu")

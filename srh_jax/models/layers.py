@@ -11,6 +11,7 @@ import functools
 import math
 from typing import Any, Sequence
 
+from absl import logging
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -64,7 +65,14 @@ def resolve_conv_backend(name):
     return "onednn"
   if name == "onednn":
     raise ValueError(f"conv backend 'onednn' is unusable here: {reason}")
+  _warn_fallback(reason)
   return "xla"
+
+
+@functools.cache
+def _warn_fallback(reason):
+  logging.warning("conv backend 'auto': oneDNN is unusable, so XLA's (slower) convolutions "
+                  "run: %s", reason)
 
 
 @contextlib.contextmanager

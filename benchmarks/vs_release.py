@@ -146,11 +146,13 @@ def summary(rows):
 
 
 def markdown(result):
+  trains = any(r["mode"] == "train" for r in result["rows"])
+  training_remat = ", training remat_features" if trains and result["remat_features"] else ""
   setup = "".join(f", {k} {result[k]}" for k in ("rounds", "runs", "warmup") if k in result)
   lines = [f"{result['date']}, {result['machine']['cpu']}, {result['machine']['cores']} cores, "
            f"threads {result['threads']}, max_disp {result['max_disp']}{setup}, ours with "
            f"{result['conv_backend']} convolutions"
-           f"{', training remat_features' if result['remat_features'] else ''}", ""]
+           f"{training_remat}", ""]
   lines += summary(result["rows"]) + ["", "Each round (median of its runs):", ""]
   lines += ["| mode | size | round | release s | ours s | speed-up | release peak RSS GiB | "
             "ours peak RSS GiB | ours / release RSS | load (1 min) |", "|" + "---|" * 10]
@@ -220,7 +222,7 @@ def main():
       height, width = common.parse_size(size)
       config = {"mode": mode, "height": height, "width": width, "max_disp": args.max_disp,
                 "threads": args.threads, "runs": args.runs, "warmup": args.warmup,
-                "conv_backend": args.conv_backend, "remat_features": args.remat_features, "remat_features": args.remat_features,
+                "conv_backend": args.conv_backend, "remat_features": args.remat_features,
                 "release_dir": os.path.abspath(args.release_dir)}
       for round_ in range(1, args.rounds + 1):
         row = {"mode": mode, "size": size, "round": round_,

@@ -21,7 +21,8 @@ def get_config():
   config.model.aggregation = "srh"  # "srh", "stacked_gru" or "cnn3d"
   config.model.remat = "step"  # "none", "step" or "nested"
   # Also rematerialise the feature extractor's blocks: with oneDNN's convolutions 28% fewer
-  # buffer bytes for about 2% more time per step (docs/benchmarks.md).
+  # XLA buffer bytes for about 2% more time per step (docs/benchmarks.md; with XLA's
+  # convolutions its time cost was not measured alternately).
   config.model.remat_features = True
   # "streaming" (the default) or "volume": the same soft-argmin (within 1e-3 px, and its
   # gradient), without the (D + 1) x H x W volume in evaluation or training.

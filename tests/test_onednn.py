@@ -32,7 +32,7 @@ def _lax_conv(x, kernel, stride, padding, dilation):
 @needs_onednn
 @pytest.mark.parametrize("k,stride,padding,dilation,h,w", [
     (3, 1, 1, 1, 9, 13), (3, 2, 1, 1, 10, 13), (3, 2, 1, 1, 11, 12), (3, 1, 2, 2, 12, 12),
-    (3, 1, 0, 1, 8, 8), (1, 1, 0, 1, 7, 9), (5, 3, 2, 1, 11, 10)])
+    (3, 1, 0, 1, 8, 8), (1, 1, 0, 1, 7, 9), (5, 3, 2, 1, 11, 10), (3, 2, 1, 2, 13, 12)])
 def test_conv_and_gradients_match_lax(k, stride, padding, dilation, h, w):
   # Reference: lax's convolution and JAX's own differentiation of it (not our VJP).
   rng = np.random.default_rng(k * 100 + h)
@@ -45,24 +45,39 @@ def test_conv_and_gradients_match_lax(k, stride, padding, dilation, h, w):
       return layers.conv(a, b, stride, padding, dilation)
 
   got, got_vjp = jax.vjp(ours, x, kernel)
-  assert "srh_onednn_conv_fwd" in jax.jit(ours).lower(x, kernel).as_text()
   g = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
+  assert "srh_onednn_conv_fwd" in jax.jit(ours).lower(x, kernel).as_text()
+  hlo = jax.jit(lambda a, b: jax.vjp(ours, a, b)[1](g)).lower(x, kernel).as_text()
+  assert "srh_onednn_conv_bwd_data" in hlo and "srh_onednn_conv_bwd_weights" in hlo
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
   for a, b in zip(jax.jit(got_vjp)(g), want_vjp(g)):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
 @needs_onednn
-def test_bfloat16_conv_matches_float32_conv_of_the_same_values():
+def test_bfloat16_conv_and_gradients_match_float32_of_the_same_values():
+  if not onednn.supports(jnp.zeros((1, 1, 1, 1), jnp.bfloat16), jnp.zeros((1, 1, 1, 1),
+                                                                          jnp.bfloat16)):
+    pytest.skip("this CPU's oneDNN has no bfloat16 convolutions")
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.normal(size=(1, 16, 24, 32)), jnp.bfloat16)
   kernel = jnp.asarray(rng.normal(size=(3, 3, 32, 16)) * 0.1, jnp.bfloat16)
-  with layers.conv_backend("onednn"):
-    got = jax.jit(layers.conv)(x, kernel)
-  want = _lax_conv(x.astype(jnp.float32), kernel.astype(jnp.float32), 1, 1, 1)
-  assert got.dtype == jnp.bfloat16
-  # Products of bfloat16 values are exact in float32; only the bfloat16 output rounds.
-  np.testing.assert_allclose(got.astype(jnp.float32), want, rtol=1e-2, atol=1e-2)
+  g = jnp.asarray(rng.normal(size=(1, 16, 24, 16)), jnp.bfloat16)
+
+  def ours(a, b):
+    with layers.conv_backend("onednn"):
+      y, vjp = jax.vjp(layers.conv, a, b)
+      return (y,) + vjp(g)
+
+  assert "srh_onednn_conv_bwd_weights" in jax.jit(ours).lower(x, kernel).as_text()
+  got = jax.jit(ours)(x, kernel)
+  f32 = lambda a: a.astype(jnp.float32)
+  y, vjp = jax.vjp(lambda a, b: _lax_conv(a, b, 1, 1, 1), f32(x), f32(kernel))
+  want = (y,) + vjp(f32(g))
+  # Products of bfloat16 values are exact in float32; the bfloat16 outputs round (8 bits).
+  for a, b in zip(got, want):
+    assert a.dtype == jnp.bfloat16
+    np.testing.assert_allclose(f32(a), b, rtol=1e-2, atol=1e-2 * float(jnp.max(jnp.abs(b))))
 
 
 @needs_onednn
@@ -119,10 +134,15 @@ def test_backend_choice_and_errors(monkeypatch, caplog):
     srhnet.SRHNet(conv_backend="mkl").init(jax.random.key(0), jnp.zeros((1, 256, 256, 3)),
                                            jnp.zeros((1, 256, 256, 3)))
   assert layers.resolve_conv_backend("xla") == "xla"
+  layers._warn_fallback.cache_clear()
   monkeypatch.setattr(onednn, "unavailable_reason", lambda: "no libdnnl here")
   assert layers.resolve_conv_backend("auto") == "xla"
   assert "XLA's (slower) convolutions run: no libdnnl here" in caplog.text
   with pytest.raises(ValueError, match="unusable here: no libdnnl here"):
+    layers.resolve_conv_backend("onednn")
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  assert layers.resolve_conv_backend("auto") == "xla"
+  with pytest.raises(ValueError, match="one CPU device only"):
     layers.resolve_conv_backend("onednn")
   # 3-D convolutions (the cnn3d baseline) stay on XLA under the oneDNN backend.
   assert not onednn.supports(jnp.zeros((1, 4, 4, 4, 2)), jnp.zeros((3, 3, 3, 2, 2)))

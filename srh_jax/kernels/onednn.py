@@ -1,9 +1,10 @@
 """2-D convolutions through oneDNN on XLA:CPU: an XLA FFI library built on first use.
 
 XLA:CPU runs convolutions in YNNPACK, which reaches 100-150 GFLOP/s on this model's small
-1/4- to 1/16-scale maps on 2 cores; oneDNN (which PyTorch uses) runs the same float32
-convolutions 1.5-2x faster and their gradients about 3x faster, and it runs bfloat16 ones on
-the AMX units, which XLA:CPU does not reach (docs/benchmarks.md). `onednn_conv.cc` wraps
+1/4- to 1/16-scale maps on 2 cores. Over the SRH step's convolution shapes oneDNN (which
+PyTorch uses) ran the float32 forwards 1.45x and forward plus gradients 2.0x as fast, and it
+runs bfloat16 ones on the AMX units, which XLA:CPU does not reach
+(benchmarks/results/conv_backends.md, docs/benchmarks.md). `onednn_conv.cc` wraps
 oneDNN's forward, backward-data and backward-weights convolutions as FFI handlers;
 `srh_jax.models.layers.conv` calls them when the convolution backend is "onednn".
 
@@ -31,26 +32,30 @@ _SOURCE = pathlib.Path(__file__).with_name("onednn_conv.cc")
 _TARGETS = {"srh_onednn_conv_fwd": "SrhOnednnConvFwd",
             "srh_onednn_conv_bwd_data": "SrhOnednnConvBwdData",
             "srh_onednn_conv_bwd_weights": "SrhOnednnConvBwdWeights"}
-DTYPES = (jnp.float32, jnp.bfloat16)
 
 
-def _build(path):
-  """Compiles `onednn_conv.cc` into the shared library `path` (atomically)."""
+def _command(out):
+  """The compiler command that builds the library into `out`."""
   root = os.environ.get("ONEDNN_ROOT")
   flags = [f"-I{jax.ffi.include_dir()}"]
   if root:
     flags += [f"-I{root}/include", f"-L{root}/lib", f"-Wl,-rpath,{root}/lib"]
+  return [os.environ.get("CXX", "c++"), "-O2", "-std=c++17", "-shared", "-fPIC", "-w", *flags,
+          str(_SOURCE), "-o", str(out), "-ldnnl"]
+
+
+def _build(path):
+  """Compiles `onednn_conv.cc` into the shared library `path` (atomically)."""
   path.parent.mkdir(parents=True, exist_ok=True)
   with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
     out = pathlib.Path(tmp) / path.name
-    cmd = [os.environ.get("CXX", "c++"), "-O2", "-std=c++17", "-shared", "-fPIC", "-w",
-           *flags, str(_SOURCE), "-o", str(out), "-ldnnl"]
+    cmd = _command(out)
     try:
       result = subprocess.run(cmd, capture_output=True, text=True)
     except FileNotFoundError as e:
       raise OSError(f"no C++ compiler {cmd[0]!r} to build {_SOURCE.name} (set $CXX)") from e
     if result.returncode:
-      raise OSError(f"building {_SOURCE.name} failed ({' '.join(cmd)}):\n"
+      raise OSError(f"building {_SOURCE.name} failed ({' '.join(_command(path))}):\n"
                     f"{result.stderr[-2000:]}\noneDNN's headers and library are needed: "
                     "`apt-get install libdnnl-dev`, or ONEDNN_ROOT=<prefix with include/, lib/>")
     os.replace(out, path)
@@ -58,10 +63,10 @@ def _build(path):
 
 @functools.cache
 def _library():
-  """Builds (once per source, jaxlib and ONEDNN_ROOT) and loads the library, registers its
-  FFI targets. Raises OSError when it cannot be built or loaded."""
+  """Builds (once per source, jaxlib and compiler command) and loads the library, registers
+  its FFI targets. Raises OSError when it cannot be built or loaded."""
   key = hashlib.sha256(_SOURCE.read_bytes())
-  key.update(f"{jaxlib.__version__} {os.environ.get('ONEDNN_ROOT', '')}".encode())
+  key.update(" ".join([jaxlib.__version__] + _command("")).encode())
   cache = pathlib.Path(os.environ.get("SRH_JAX_CACHE", pathlib.Path.home() / ".cache/srh_jax"))
   path = cache / f"srh_onednn_conv_{key.hexdigest()[:16]}.so"
   if not path.exists():
@@ -76,8 +81,10 @@ def _library():
   return library
 
 
+@functools.cache
 def unavailable_reason():
-  """None if the oneDNN convolutions can be used here, else why not (a message)."""
+  """None if the oneDNN convolutions can be used here, else why not (a message). Tried once
+  per process."""
   try:
     _library()
   except OSError as e:
@@ -85,9 +92,18 @@ def unavailable_reason():
   return None
 
 
+@functools.cache
+def _bfloat16():
+  """Whether this CPU runs oneDNN's bfloat16 convolutions (AVX-512 or newer)."""
+  return unavailable_reason() is None and bool(_library().SrhOnednnSupportsBf16())
+
+
 def supports(x, kernel):
-  """Whether `conv` takes these operands: 2-D kernels, both float32 or both bfloat16."""
-  return kernel.ndim == 4 and x.dtype == kernel.dtype and any(x.dtype == d for d in DTYPES)
+  """Whether `conv` takes these operands: 2-D kernels, both float32, or both bfloat16 on a
+  CPU whose oneDNN has bfloat16 convolutions."""
+  if kernel.ndim != 4 or x.dtype != kernel.dtype:
+    return False
+  return x.dtype == jnp.float32 or (x.dtype == jnp.bfloat16 and _bfloat16())
 
 
 def _call(target, shape, dtype, a, b, stride, padding, dilation):

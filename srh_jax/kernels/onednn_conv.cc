@@ -9,6 +9,7 @@
 // Dilations are PyTorch's (1 = none). Primitives are built once per shape and cached;
 // oneDNN may keep the weights in a blocked layout, so they are reordered on each call.
 #include <cstdint>
+#include <exception>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -44,6 +45,12 @@ struct Plan {
 dnnl::engine& Engine() {
   static dnnl::engine engine(dnnl::engine::kind::cpu, 0);
   return engine;
+}
+
+std::string Shape(ffi::AnyBuffer::Dimensions d) {
+  std::string out = "(";
+  for (size_t i = 0; i < d.size(); ++i) out += (i ? ", " : "") + std::to_string(d[i]);
+  return out + ")";
 }
 
 memory::dims Nchw(ffi::AnyBuffer::Dimensions d) { return {d[0], d[3], d[1], d[2]}; }
@@ -174,8 +181,10 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::A
       if (plan.reorder) plan.weights_reorder.execute(stream, wei_m, user_w);
     }
     stream.wait();
-  } catch (const dnnl::error& e) {
-    return ffi::Error::Internal(std::string("srh onednn conv: ") + e.what());
+  } catch (const std::exception& e) {
+    return ffi::Error::Internal("srh onednn conv (kind " + std::to_string(kind) + ", src " +
+                                Shape(src_d) + ", weights " + Shape(wei_d) + ", dst " +
+                                Shape(dst_d) + "): " + e.what());
   }
   return ffi::Error::Success();
 }
@@ -191,6 +200,17 @@ ffi::Error Handler(ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::AnyBuffe
 }
 
 }  // namespace
+
+// 1 if oneDNN can build a bfloat16 convolution on this CPU (it needs AVX-512), else 0.
+extern "C" int SrhOnednnSupportsBf16() {
+  try {
+    MakePlan(kForward, memory::data_type::bf16, {1, 16, 8, 8}, {16, 16, 3, 3}, {1, 16, 8, 8},
+             {1, 1, 1, 1, 1, 1, 1, 1});
+    return 1;
+  } catch (const std::exception&) {
+    return 0;
+  }
+}
 
 #define SRH_BIND()                                                                       \
   ffi::Ffi::Bind()                                                                       \

@@ -52,13 +52,18 @@ def resolve_conv_backend(name):
   """The backend ("xla" or "onednn") that `conv_backend(name)` would use here.
 
   "auto" is "onednn" where JAX runs on one CPU device and the oneDNN library builds
-  (`srh_jax.kernels.onednn`), else "xla"; "onednn" raises ValueError where it is unusable.
+  (`srh_jax.kernels.onednn`), else "xla"; "onednn" raises ValueError where it is unusable
+  (the library does not build, another platform, or several devices: the calls have no
+  sharding rule).
   """
   if name not in CONV_BACKENDS:
     raise ValueError(f"conv backend must be one of {CONV_BACKENDS}, got {name!r}")
   if name == "xla":
     return name
-  if name == "auto" and (jax.default_backend() != "cpu" or jax.device_count() > 1):
+  if jax.default_backend() != "cpu" or jax.device_count() > 1:
+    if name == "onednn":
+      raise ValueError(f"conv backend 'onednn' runs on one CPU device only, not on "
+                       f"{jax.device_count()} {jax.default_backend()} device(s)")
     return "xla"
   reason = onednn.unavailable_reason()
   if reason is None:
@@ -80,7 +85,9 @@ def conv_backend(name):
   """Within the block, `conv` runs 2-D float32 and bfloat16 convolutions on `name`.
 
   Read when `conv` is traced; the choice is kept for its gradient. 3-D and mixed-dtype
-  convolutions always run on XLA.
+  convolutions always run on XLA. JAX caches traces by function and arguments, not by this
+  setting: enter the block inside the function that is jitted (as `SRHNet.__call__` does),
+  not around a call of an already traced one.
   """
   token = _conv_backend.set(resolve_conv_backend(name))
   try:
@@ -114,15 +121,19 @@ def conv(x, kernel, stride=1, padding=1, dilation=1):
   return _conv_vjp(x, kernel, stride, padding, dilation, backend)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
-def _conv_vjp(x, kernel, stride, padding, dilation, backend):
+def _conv_on(backend, x, kernel, stride, padding, dilation):
   if backend == "onednn":
     return onednn.conv(x, kernel, stride, padding, dilation)
   return _conv(x, kernel, stride, padding, dilation)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _conv_vjp(x, kernel, stride, padding, dilation, backend):
+  return _conv_on(backend, x, kernel, stride, padding, dilation)
+
+
 def _conv_fwd(x, kernel, stride, padding, dilation, backend):
-  return _conv_vjp(x, kernel, stride, padding, dilation, backend), (x, kernel)
+  return _conv_on(backend, x, kernel, stride, padding, dilation), (x, kernel)
 
 
 def _conv_bwd(stride, padding, dilation, backend, residuals, grad):

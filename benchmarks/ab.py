@@ -1,4 +1,4 @@
-"""Two compilations of the same pass (--a, --b: convolutions, scheduler, feature remat), one process.
+"""Two compilations of one pass (--a, --b: convolutions, scheduler, feature remat), one process.
 
 Compiles the pass once per variant, prints XLA's buffer total of each, runs each once, then
 alternates them for --rounds rounds (the order flips every round) and prints each round's

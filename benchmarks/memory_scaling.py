@@ -142,9 +142,9 @@ def _gib(value):
 
 
 def markdown(records):
-  lines = ["| aggregation | mode | regression | remat | convolutions | max_disp | size | XLA temp GiB | "
-           "XLA args GiB | XLA out GiB | XLA total GiB | peak RSS GiB | pass s | status | "
-           "load |",
+  lines = ["| aggregation | mode | regression | remat | convolutions | max_disp | size | "
+           "XLA temp GiB | XLA args GiB | XLA out GiB | XLA total GiB | peak RSS GiB | pass s | "
+           "status | load |",
            "|" + "---|" * 15]
   order = lambda r: (r["aggregation"], r["mode"], r["regression"], _remat(r), r["conv_backend"],
                      [int(v) for v in r["size"].split("x")], r["max_disp"])

@@ -123,7 +123,8 @@ def main():
           f"{common.load_average()[0]:.1f})", flush=True)
   result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
                                                                time.gmtime()),
-            "xla_flags": args.xla_flags, "conv_backend": backend, "matmul_gflops": {k: v / 1e9 for k, v in rates.items()},
+            "xla_flags": args.xla_flags, "conv_backend": backend,
+            "matmul_gflops": {k: v / 1e9 for k, v in rates.items()},
             "rows": rows, "stages": stages}
 
   def save():

@@ -10,7 +10,7 @@ oneDNN's forward, backward-data and backward-weights convolutions as FFI handler
 
 Building needs a C++17 compiler (`$CXX`, default `c++`) and oneDNN's headers and library:
 Debian/Ubuntu `apt-get install libdnnl-dev`, or `ONEDNN_ROOT` set to a prefix holding
-include/ and lib/. The library is compiled once per source, jaxlib and oneDNN prefix into
+include/ and lib/. The library is compiled once per source, jaxlib and compiler command into
 `$SRH_JAX_CACHE` (default ~/.cache/srh_jax) and loaded from there afterwards.
 """
 

@@ -31,14 +31,20 @@ struct Geometry {
   int64_t stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right, dilation_h, dilation_w;
 };
 
-// One cached primitive and the reorder between the user's HWIO weights and its own.
+// The execution arguments of (src, weights, dst) for each kind.
+constexpr int kArgs[3][3] = {{DNNL_ARG_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DST},
+                             {DNNL_ARG_DIFF_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DIFF_DST},
+                             {DNNL_ARG_SRC, DNNL_ARG_DIFF_WEIGHTS, DNNL_ARG_DIFF_DST}};
+
+// One cached primitive, its operands' layouts, and the reorder between the user's HWIO
+// weights and its own.
 struct Plan {
   dnnl::primitive conv;
+  memory::desc src, dst;     // NHWC
   memory::desc weights;      // the primitive's weights (or diff weights) layout
   memory::desc user_weights; // HWIO
   bool reorder;
   dnnl::reorder weights_reorder;
-  size_t scratchpad_bytes;
   memory::desc scratchpad;
 };
 
@@ -76,6 +82,8 @@ std::unique_ptr<Plan> MakePlan(Kind kind, memory::data_type type, const memory::
                                       dst_md, strides, dilates, pad_l, pad_r),
       attr, eng);
   auto plan = std::make_unique<Plan>();
+  plan->src = src_md;
+  plan->dst = dst_md;
   plan->user_weights = user_wei;
   if (kind == kForward) {
     plan->conv = dnnl::convolution_forward(fwd);
@@ -98,7 +106,6 @@ std::unique_ptr<Plan> MakePlan(Kind kind, memory::data_type type, const memory::
     plan->weights = bwd.diff_weights_desc();
     plan->scratchpad = bwd.scratchpad_desc();
   }
-  plan->scratchpad_bytes = plan->scratchpad.get_size();
   plan->reorder = plan->weights != user_wei;
   if (plan->reorder) {
     // Forward and backward data read the user's weights; backward weights writes them.
@@ -158,9 +165,9 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::A
     auto& eng = Engine();
     thread_local dnnl::stream stream(eng);
     thread_local std::vector<char> scratch, blocked;
-    if (scratch.size() < plan.scratchpad_bytes) scratch.resize(plan.scratchpad_bytes);
-    memory src_m(memory::desc(Nchw(src_d), type, memory::format_tag::nhwc), eng, src);
-    memory dst_m(memory::desc(Nchw(dst_d), type, memory::format_tag::nhwc), eng, dst);
+    if (scratch.size() < plan.scratchpad.get_size()) scratch.resize(plan.scratchpad.get_size());
+    memory src_m(plan.src, eng, src);
+    memory dst_m(plan.dst, eng, dst);
     memory user_w(plan.user_weights, eng, wei);
     memory wei_m = user_w;
     if (plan.reorder) {
@@ -169,16 +176,11 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::A
       if (kind != kBackwardWeights) plan.weights_reorder.execute(stream, user_w, wei_m);
     }
     memory scratch_m(plan.scratchpad, eng, scratch.data());
-    if (kind == kForward) {
-      plan.conv.execute(stream, {{DNNL_ARG_SRC, src_m}, {DNNL_ARG_WEIGHTS, wei_m},
-                                 {DNNL_ARG_DST, dst_m}, {DNNL_ARG_SCRATCHPAD, scratch_m}});
-    } else if (kind == kBackwardData) {
-      plan.conv.execute(stream, {{DNNL_ARG_DIFF_SRC, src_m}, {DNNL_ARG_WEIGHTS, wei_m},
-                                 {DNNL_ARG_DIFF_DST, dst_m}, {DNNL_ARG_SCRATCHPAD, scratch_m}});
-    } else {
-      plan.conv.execute(stream, {{DNNL_ARG_SRC, src_m}, {DNNL_ARG_DIFF_WEIGHTS, wei_m},
-                                 {DNNL_ARG_DIFF_DST, dst_m}, {DNNL_ARG_SCRATCHPAD, scratch_m}});
-      if (plan.reorder) plan.weights_reorder.execute(stream, wei_m, user_w);
+    const int* args = kArgs[kind];
+    plan.conv.execute(stream, {{args[0], src_m}, {args[1], wei_m}, {args[2], dst_m},
+                               {DNNL_ARG_SCRATCHPAD, scratch_m}});
+    if (kind == kBackwardWeights && plan.reorder) {
+      plan.weights_reorder.execute(stream, wei_m, user_w);
     }
     stream.wait();
   } catch (const std::exception& e) {

@@ -54,6 +54,60 @@ def test_conv_and_gradients_match_lax(k, stride, padding, dilation, h, w):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize("backend", [
+    "xla", pytest.param("onednn", marks=needs_onednn)])
+def test_conv_add_and_gradients_match_lax(backend):
+  # conv(x, k, add=z) = conv(x, k) + z, with z's gradient the output's; under oneDNN z's
+  # buffer becomes the output's, so z used again afterwards must be intact.
+  rng = np.random.default_rng(3)
+  x = jnp.asarray(rng.normal(size=(2, 9, 11, 5)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(3, 3, 5, 6)), jnp.float32)
+  z = jnp.asarray(rng.normal(size=(2, 5, 6, 6)), jnp.float32)
+  g = jnp.asarray(rng.normal(size=z.shape), jnp.float32)
+  want, want_vjp = jax.vjp(lambda a, b, c: _lax_conv(a, b, 2, 1, 1) + c, x, kernel, z)
+
+  def ours(a, b, c):
+    with layers.conv_backend(backend):
+      return layers.conv(a, b, 2, 1, 1, add=c), 2 * c
+
+  (got, twice), got_vjp = jax.vjp(ours, x, kernel, z)
+  if backend == "onednn":
+    assert "srh_onednn_conv_fwd_add" in jax.jit(ours).lower(x, kernel, z).as_text()
+  np.testing.assert_allclose(jax.jit(ours)(x, kernel, z)[1], 2 * np.asarray(z))
+  np.testing.assert_allclose(twice, 2 * np.asarray(z))
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+  for a, b in zip(jax.jit(got_vjp)((g, jnp.zeros_like(g))), want_vjp(g)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+@needs_onednn
+@pytest.mark.parametrize("k,stride,padding,output_padding,h,w", [
+    (4, 2, 1, 0, 5, 7), (3, 2, 1, 1, 6, 5), (3, 1, 1, 0, 4, 6), (5, 3, 2, 2, 4, 5)])
+def test_conv_transpose_and_gradients_match_xla(k, stride, padding, output_padding, h, w):
+  # Reference: XLA's forms (tested against the scatter-add definition in test_layers) and
+  # JAX's own differentiation of them.
+  rng = np.random.default_rng(k * 10 + h)
+  x = jnp.asarray(rng.normal(size=(2, h, w, 5)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(k, k, 5, 3)), jnp.float32)
+  transpose = lambda a, b: layers.conv_transpose(a, b, stride, padding, output_padding)
+  want, want_vjp = jax.vjp(transpose, x, kernel)
+
+  def ours(a, b):
+    with layers.conv_backend("onednn"):
+      return transpose(a, b)
+
+  got, got_vjp = jax.vjp(ours, x, kernel)
+  g = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
+  hlo = jax.jit(lambda a, b: jax.vjp(ours, a, b)[1](g)).lower(x, kernel).as_text()
+  assert "srh_onednn_conv_bwd_data" in jax.jit(ours).lower(x, kernel).as_text()
+  assert "srh_onednn_conv_fwd" in hlo and "srh_onednn_conv_bwd_weights" in hlo
+  assert got.shape == want.shape == (2, (h - 1) * stride - 2 * padding + k + output_padding,
+                                     (w - 1) * stride - 2 * padding + k + output_padding, 3)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+  for a, b in zip(jax.jit(got_vjp)(g), want_vjp(g)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
 @needs_onednn
 def test_bfloat16_conv_and_gradients_match_float32_of_the_same_values():
   if not onednn.supports(jnp.zeros((1, 1, 1, 1), jnp.bfloat16), jnp.zeros((1, 1, 1, 1),

@@ -30,6 +30,7 @@ import numpy as np
 _SOURCE = pathlib.Path(__file__).with_name("onednn_conv.cc")
 # FFI target name -> the handler's symbol in the library.
 _TARGETS = {"srh_onednn_conv_fwd": "SrhOnednnConvFwd",
+            "srh_onednn_conv_fwd_add": "SrhOnednnConvFwdAdd",
             "srh_onednn_conv_bwd_data": "SrhOnednnConvBwdData",
             "srh_onednn_conv_bwd_weights": "SrhOnednnConvBwdWeights"}
 
@@ -106,34 +107,41 @@ def supports(x, kernel):
   return x.dtype == jnp.float32 or (x.dtype == jnp.bfloat16 and _bfloat16())
 
 
-def _call(target, shape, dtype, a, b, stride, padding, dilation):
+def _call(target, shape, dtype, operands, stride, padding, dilation, aliases=None):
   _library()
   geometry = {name: np.int64(value) for name, value in (
       ("stride_h", stride), ("stride_w", stride), ("pad_top", padding), ("pad_bottom", padding),
       ("pad_left", padding), ("pad_right", padding), ("dilation_h", dilation),
       ("dilation_w", dilation))}
-  return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(shape, dtype),
-                          vmap_method="sequential")(a, b, **geometry)
+  return jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(shape, dtype), vmap_method="sequential",
+                          input_output_aliases=aliases)(*operands, **geometry)
 
 
-def conv(x, kernel, stride, padding, dilation):
+def conv(x, kernel, stride, padding, dilation, add=None):
   """`jax.lax.conv_general_dilated` with PyTorch's integer geometry, channels-last.
 
   x: (B, H, W, Cin); kernel: (KH, KW, Cin, Cout) of the same dtype -> (B, Ho, Wo, Cout).
+  add: None, or an array of the output's shape and dtype that oneDNN adds as it writes the
+  output (its sum post-op, in add's buffer), saving XLA a pass over both.
   """
-  out = [(n + 2 * padding - dilation * (k - 1) - 1) // stride + 1
-         for n, k in zip(x.shape[1:3], kernel.shape[:2])]
-  return _call("srh_onednn_conv_fwd", (x.shape[0], *out, kernel.shape[-1]), x.dtype, x, kernel,
-               stride, padding, dilation)
+  out = (x.shape[0], *[(n + 2 * padding - dilation * (k - 1) - 1) // stride + 1
+                       for n, k in zip(x.shape[1:3], kernel.shape[:2])], kernel.shape[-1])
+  if add is None:
+    return _call("srh_onednn_conv_fwd", out, x.dtype, (x, kernel), stride, padding, dilation)
+  if add.shape != out or add.dtype != x.dtype:
+    raise ValueError(f"onednn conv: the addend is {add.dtype}{list(add.shape)}, the output "
+                     f"{x.dtype}{list(out)}")
+  return _call("srh_onednn_conv_fwd_add", out, x.dtype, (x, kernel, add), stride, padding,
+               dilation, aliases={2: 0})
 
 
 def conv_backward_data(grad, kernel, x_shape, stride, padding, dilation):
   """The gradient of `conv` with respect to x: (B, Ho, Wo, Cout) -> x_shape."""
-  return _call("srh_onednn_conv_bwd_data", tuple(x_shape), grad.dtype, grad, kernel, stride,
+  return _call("srh_onednn_conv_bwd_data", tuple(x_shape), grad.dtype, (grad, kernel), stride,
                padding, dilation)
 
 
 def conv_backward_weights(x, grad, kernel_shape, stride, padding, dilation):
   """The gradient of `conv` with respect to the kernel: -> kernel_shape."""
-  return _call("srh_onednn_conv_bwd_weights", tuple(kernel_shape), x.dtype, x, grad, stride,
+  return _call("srh_onednn_conv_bwd_weights", tuple(kernel_shape), x.dtype, (x, grad), stride,
                padding, dilation)

@@ -3,12 +3,14 @@
 // Three handlers share one geometry (the forward convolution's strides, paddings and
 // dilations):
 //   srh_onednn_conv_fwd          x (B, H, W, Ci), w (KH, KW, Ci, Co) -> y (B, Ho, Wo, Co)
+//   srh_onednn_conv_fwd_add      x, w, z (B, Ho, Wo, Co)            -> y + z, in z's buffer
 //   srh_onednn_conv_bwd_data     dy (B, Ho, Wo, Co), w              -> dx (B, H, W, Ci)
 //   srh_onednn_conv_bwd_weights  x, dy                              -> dw (KH, KW, Ci, Co)
 // float32 or bfloat16, all operands of one type (bf16 accumulates in f32 inside oneDNN).
 // Dilations are PyTorch's (1 = none). Primitives are built once per shape and cached;
 // oneDNN may keep the weights in a blocked layout, so they are reordered on each call.
 #include <cstdint>
+#include <cstring>
 #include <exception>
 #include <map>
 #include <memory>
@@ -25,16 +27,17 @@ using dnnl::memory;
 
 namespace {
 
-enum Kind : int64_t { kForward = 0, kBackwardData = 1, kBackwardWeights = 2 };
+enum Kind : int64_t { kForward = 0, kBackwardData = 1, kBackwardWeights = 2, kForwardAdd = 3 };
 
 struct Geometry {
   int64_t stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right, dilation_h, dilation_w;
 };
 
 // The execution arguments of (src, weights, dst) for each kind.
-constexpr int kArgs[3][3] = {{DNNL_ARG_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DST},
+constexpr int kArgs[4][3] = {{DNNL_ARG_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DST},
                              {DNNL_ARG_DIFF_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DIFF_DST},
-                             {DNNL_ARG_SRC, DNNL_ARG_DIFF_WEIGHTS, DNNL_ARG_DIFF_DST}};
+                             {DNNL_ARG_SRC, DNNL_ARG_DIFF_WEIGHTS, DNNL_ARG_DIFF_DST},
+                             {DNNL_ARG_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DST}};
 
 // One cached primitive, its operands' layouts, and the reorder between the user's HWIO
 // weights and its own.
@@ -74,18 +77,25 @@ std::unique_ptr<Plan> MakePlan(Kind kind, memory::data_type type, const memory::
   memory::dims dilates = {g.dilation_h - 1, g.dilation_w - 1};
   memory::dims pad_l = {g.pad_top, g.pad_left};
   memory::dims pad_r = {g.pad_bottom, g.pad_right};
-  dnnl::primitive_attr attr;
+  dnnl::primitive_attr attr, fwd_attr;
   attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+  fwd_attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+  if (kind == kForwardAdd) {
+    // dst = conv(src) + dst: the sum post-op adds what the buffer holds.
+    dnnl::post_ops sum;
+    sum.append_sum(1.0f);
+    fwd_attr.set_post_ops(sum);
+  }
   auto algo = dnnl::algorithm::convolution_direct;
   dnnl::convolution_forward::primitive_desc fwd(
       dnnl::convolution_forward::desc(dnnl::prop_kind::forward_training, algo, src_md, any_wei,
                                       dst_md, strides, dilates, pad_l, pad_r),
-      attr, eng);
+      fwd_attr, eng);
   auto plan = std::make_unique<Plan>();
   plan->src = src_md;
   plan->dst = dst_md;
   plan->user_weights = user_wei;
-  if (kind == kForward) {
+  if (kind == kForward || kind == kForwardAdd) {
     plan->conv = dnnl::convolution_forward(fwd);
     plan->weights = fwd.weights_desc();
     plan->scratchpad = fwd.scratchpad_desc();
@@ -131,8 +141,9 @@ const Plan& GetPlan(Kind kind, memory::data_type type, const memory::dims& src,
   return *plan;
 }
 
-ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::AnyBuffer> out,
-               Geometry g) {
+// `add`, for kForwardAdd only: the addend, which XLA places in the output's buffer.
+ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, const ffi::AnyBuffer* add,
+               ffi::Result<ffi::AnyBuffer> out, Geometry g) {
   memory::data_type type;
   auto element = a.element_type();
   if (element == ffi::DataType::F32) {
@@ -150,7 +161,10 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::A
   // Operands by role: (src, weights, dst) buffers and their dims.
   ffi::AnyBuffer::Dimensions src_d, wei_d, dst_d;
   void *src, *wei, *dst;
-  if (kind == kForward) {
+  if (add && (add->element_type() != element || add->size_bytes() != out->size_bytes())) {
+    return ffi::Error::InvalidArgument("srh onednn conv: the addend must match the output");
+  }
+  if (kind == kForward || kind == kForwardAdd) {
     src_d = a.dimensions(), wei_d = b.dimensions(), dst_d = out->dimensions();
     src = a.untyped_data(), wei = b.untyped_data(), dst = out->untyped_data();
   } else if (kind == kBackwardData) {
@@ -176,6 +190,9 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::A
       if (kind != kBackwardWeights) plan.weights_reorder.execute(stream, user_w, wei_m);
     }
     memory scratch_m(plan.scratchpad, eng, scratch.data());
+    if (add && add->untyped_data() != dst) {
+      std::memcpy(dst, add->untyped_data(), add->size_bytes());
+    }
     const int* args = kArgs[kind];
     plan.conv.execute(stream, {{args[0], src_m}, {args[1], wei_m}, {args[2], dst_m},
                                {DNNL_ARG_SCRATCHPAD, scratch_m}});
@@ -196,7 +213,16 @@ ffi::Error Handler(ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::Result<ffi::AnyBuffe
                    int64_t stride_h, int64_t stride_w, int64_t pad_top, int64_t pad_bottom,
                    int64_t pad_left, int64_t pad_right, int64_t dilation_h,
                    int64_t dilation_w) {
-  return Run(kind, a, b, out,
+  return Run(kind, a, b, nullptr, out,
+             {stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right, dilation_h,
+              dilation_w});
+}
+
+ffi::Error AddHandler(ffi::AnyBuffer a, ffi::AnyBuffer b, ffi::AnyBuffer add,
+                      ffi::Result<ffi::AnyBuffer> out, int64_t stride_h, int64_t stride_w,
+                      int64_t pad_top, int64_t pad_bottom, int64_t pad_left, int64_t pad_right,
+                      int64_t dilation_h, int64_t dilation_w) {
+  return Run(kForwardAdd, a, b, &add, out,
              {stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right, dilation_h,
               dilation_w});
 }
@@ -214,10 +240,10 @@ extern "C" int SrhOnednnSupportsBf16() {
   }
 }
 
-#define SRH_BIND()                                                                       \
+#define SRH_BIND(...)                                                                    \
   ffi::Ffi::Bind()                                                                       \
       .Arg<ffi::AnyBuffer>()                                                             \
-      .Arg<ffi::AnyBuffer>()                                                             \
+      .Arg<ffi::AnyBuffer>() __VA_ARGS__                                                 \
       .Ret<ffi::AnyBuffer>()                                                             \
       .Attr<int64_t>("stride_h")                                                         \
       .Attr<int64_t>("stride_w")                                                         \
@@ -231,3 +257,5 @@ extern "C" int SrhOnednnSupportsBf16() {
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SrhOnednnConvFwd, Handler<kForward>, SRH_BIND());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SrhOnednnConvBwdData, Handler<kBackwardData>, SRH_BIND());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SrhOnednnConvBwdWeights, Handler<kBackwardWeights>, SRH_BIND());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SrhOnednnConvFwdAdd, AddHandler,
+                              SRH_BIND(.Arg<ffi::AnyBuffer>()));

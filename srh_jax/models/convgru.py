@@ -37,9 +37,10 @@ class InputConv(NamedTuple):
 class ConvGRU(nn.Module):
   """(B, h, w, Cx) or `InputConv`, state (B, h, w, features) -> new state (B, h, w, features).
 
-  Each convolution of a concatenation [x, h] runs as the sum of its two halves' convolutions:
-  the input's two do not wait for the gates, so XLA runs them alongside the state's
-  (about 5% faster evaluation on 2 cores), and they can be given precomputed.
+  Each convolution of a concatenation [x, h] runs as the sum of its two halves' convolutions
+  (`layers.Conv` of the pair): the input's can be given precomputed, and under oneDNN the
+  state's convolution adds the input's as it writes its output (10% faster evaluation than
+  a separate sum, benchmarks/results/ab_2026-12-15.md).
   """
   features: int
   dtype: Any = jnp.float32
@@ -52,11 +53,9 @@ class ConvGRU(nn.Module):
 
     def conv(name, features, h, part):
       layer = layers.Conv(features, use_bias=True, dtype=self.dtype, name=name)
-      y = layer(h, skipped_inputs=channels)  # the state's half, and the bias
       if given:
-        return getattr(x, part) + y
-      kernel = layer.variables["params"]["kernel"][..., :channels, :]
-      return layers.conv(x.astype(self.dtype), kernel.astype(self.dtype)) + y
+        return layer(h, skipped_inputs=channels, add=getattr(x, part))
+      return layer((x, h))
 
     gates = conv("ConvGates", 2 * self.features, state, "gates")
     reset_gate, update_gate = jnp.split(gates, 2, axis=-1)

@@ -96,8 +96,8 @@ def conv_backend(name):
     _conv_backend.reset(token)
 
 
-def conv(x, kernel, stride=1, padding=1, dilation=1):
-  """Convolution whose gradients are themselves plain channels-last convolutions.
+def conv(x, kernel, stride=1, padding=1, dilation=1, add=None):
+  """Convolution (plus `add`) whose gradients are themselves plain channels-last convolutions.
 
   The same function as `jax.lax.conv_general_dilated`. JAX differentiates a convolution
   into convolutions with permuted dimension numbers, which XLA's CPU backend rewrites into
@@ -105,12 +105,13 @@ def conv(x, kernel, stride=1, padding=1, dilation=1):
   fall back to a generic loop nest and the training step runs about 15x slower. Here the
   backward pass transposes the operands itself, so both gradients are convolutions in the
   forward's layout wherever they run. Under `conv_backend("onednn")` the 2-D ones and their
-  gradients run in oneDNN instead.
+  gradients run in oneDNN instead, which adds `add` as it writes the output.
 
   Args:
     x: (B, *S, Cin).
     kernel: (*K, Cin, Cout).
     stride, padding, dilation: PyTorch's integers, the same for every spatial dim.
+    add: None or (B, *O, Cout), added to the convolution.
 
   Returns:
     (B, *O, Cout) with O = (S + 2 padding - dilation (K - 1) - 1) // stride + 1.
@@ -118,13 +119,16 @@ def conv(x, kernel, stride=1, padding=1, dilation=1):
   backend = _conv_backend.get()
   if backend == "onednn" and not onednn.supports(x, kernel):
     backend = "xla"
-  return _conv_vjp(x, kernel, stride, padding, dilation, backend)
+  if add is None:
+    return _conv_vjp(x, kernel, stride, padding, dilation, backend)
+  return _conv_add_vjp(x, kernel, add.astype(x.dtype), stride, padding, dilation, backend)
 
 
-def _conv_on(backend, x, kernel, stride, padding, dilation):
+def _conv_on(backend, x, kernel, stride, padding, dilation, add=None):
   if backend == "onednn":
-    return onednn.conv(x, kernel, stride, padding, dilation)
-  return _conv(x, kernel, stride, padding, dilation)
+    return onednn.conv(x, kernel, stride, padding, dilation, add)
+  y = _conv(x, kernel, stride, padding, dilation)
+  return y if add is None else y + add
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
@@ -134,6 +138,19 @@ def _conv_vjp(x, kernel, stride, padding, dilation, backend):
 
 def _conv_fwd(x, kernel, stride, padding, dilation, backend):
   return _conv_on(backend, x, kernel, stride, padding, dilation), (x, kernel)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5, 6))
+def _conv_add_vjp(x, kernel, add, stride, padding, dilation, backend):
+  return _conv_on(backend, x, kernel, stride, padding, dilation, add)
+
+
+def _conv_add_fwd(x, kernel, add, stride, padding, dilation, backend):
+  return _conv_on(backend, x, kernel, stride, padding, dilation, add), (x, kernel)
+
+
+def _conv_add_bwd(stride, padding, dilation, backend, residuals, grad):
+  return _conv_bwd(stride, padding, dilation, backend, residuals, grad) + (grad,)
 
 
 def _conv_bwd(stride, padding, dilation, backend, residuals, grad):
@@ -166,6 +183,7 @@ def _conv_bwd(stride, padding, dilation, backend, residuals, grad):
 
 
 _conv_vjp.defvjp(_conv_fwd, _conv_bwd)
+_conv_add_vjp.defvjp(_conv_add_fwd, _conv_add_bwd)
 
 
 class Conv(nn.Module):
@@ -182,15 +200,22 @@ class Conv(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, skipped_inputs=0):
-    """x: (B, *spatial, Cin). skipped_inputs: leading input channels of the kernel that x
-    lacks, whose share of the convolution is computed elsewhere (a ConvGRU's input half,
-    see `convgru.ConvGRU`); x meets the kernel's remaining input rows."""
+  def __call__(self, x, skipped_inputs=0, add=None):
+    """x: (B, *spatial, Cin), or a pair (x0, x1) standing for their concatenation along
+    channels, convolved as the sum of the two parts' convolutions (a ConvGRU's input and
+    state, see `convgru.ConvGRU`). skipped_inputs: leading input channels of the kernel
+    that x lacks, whose share of the convolution is computed elsewhere and given as `add`
+    (B, *spatial', features), which is added to the output."""
     ks = tuple(self.kernel_size)
-    cin = skipped_inputs + x.shape[-1]
+    parts = x if isinstance(x, tuple) else (x,)
+    cin = skipped_inputs + sum(part.shape[-1] for part in parts)
     kernel = self.param("kernel", conv_kernel_init, ks + (cin, self.features))
-    y = conv(x.astype(self.dtype), kernel[..., skipped_inputs:, :].astype(self.dtype),
-             self.strides, self.padding, self.dilation)
+    y, start = add, skipped_inputs
+    for part in parts:
+      rows = kernel[..., start:start + part.shape[-1], :]
+      y = conv(part.astype(self.dtype), rows.astype(self.dtype), self.strides, self.padding,
+               self.dilation, add=y)
+      start += part.shape[-1]
     if self.use_bias:
       bias = self.param("bias", _fan_in_bias_init(cin * math.prod(ks)), (self.features,))
       y = y + bias.astype(self.dtype)
@@ -210,6 +235,12 @@ def conv_transpose(x, kernel, stride, padding, output_padding=0):
   """
   nd = kernel.ndim - 2
   ks = kernel.shape[:nd]
+  kernel = kernel.astype(x.dtype)
+  out = tuple((n - 1) * stride - 2 * padding + k + output_padding
+              for n, k in zip(x.shape[1:-1], ks))
+  if (_conv_backend.get() == "onednn" and onednn.supports(x, kernel)
+      and output_padding < stride):
+    return _onednn_conv_transpose(x, kernel, out, stride, padding)
   if nd == 2 and ks == (4, 4) and stride == 2 and padding == 1 and not output_padding:
     return _conv_transpose_4x4_s2(x, kernel)
   # A transposed convolution is a convolution of the stride-dilated input with the
@@ -217,8 +248,33 @@ def conv_transpose(x, kernel, stride, padding, output_padding=0):
   flipped = jnp.flip(kernel, axis=tuple(range(nd)))
   pads = [(k - 1 - padding, k - 1 - padding + output_padding) for k in ks]
   return jax.lax.conv_general_dilated(
-      x, flipped.astype(x.dtype), window_strides=(1,) * nd, padding=pads,
+      x, flipped, window_strides=(1,) * nd, padding=pads,
       lhs_dilation=(stride,) * nd, dimension_numbers=_channels_last(nd))
+
+
+# A transposed convolution is the input gradient of the convolution that maps its output
+# back to its input (the same kernel, in and out swapped): oneDNN's backward data, and its
+# own gradients are that convolution's forward and backward weights. output_padding < stride
+# keeps that convolution's output the size of x.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _onednn_conv_transpose(x, kernel, out, stride, padding):
+  return onednn.conv_backward_data(x, jnp.swapaxes(kernel, -1, -2), x.shape[:1] + out + kernel.shape[-1:],
+                                   stride, padding, 1)
+
+
+def _onednn_conv_transpose_fwd(x, kernel, out, stride, padding):
+  return _onednn_conv_transpose(x, kernel, out, stride, padding), (x, kernel)
+
+
+def _onednn_conv_transpose_bwd(out, stride, padding, residuals, grad):
+  x, kernel = residuals
+  swapped = jnp.swapaxes(kernel, -1, -2)
+  dx = onednn.conv(grad, swapped, stride, padding, 1)
+  dk = onednn.conv_backward_weights(grad, x, swapped.shape, stride, padding, 1)
+  return dx, jnp.swapaxes(dk, -1, -2)
+
+
+_onednn_conv_transpose.defvjp(_onednn_conv_transpose_fwd, _onednn_conv_transpose_bwd)
 
 
 # Output row 2m takes input rows m - 1 and m through kernel rows 3 and 1; row 2m + 1
@@ -247,7 +303,7 @@ def _conv_transpose_4x4_s2(x, kernel):
   cout = kernel.shape[-1]
   # (a, ty, b, tx, Cin, Cout) -> (ty, tx, Cin, a, b, Cout): phase (a, b), tap (ty, tx).
   phases = kernel[_PHASE_TAPS][:, :, _PHASE_TAPS]
-  phases = phases.transpose(1, 3, 4, 0, 2, 5).reshape(4 * cin, 4 * cout).astype(x.dtype)
+  phases = phases.transpose(1, 3, 4, 0, 2, 5).reshape(4 * cin, 4 * cout)
   padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
   patches = jnp.concatenate(
       [padded[:, ty:ty + h + 1, tx:tx + w + 1] for ty in range(2) for tx in range(2)], -1)

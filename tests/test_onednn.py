@@ -54,6 +54,33 @@ def test_conv_and_gradients_match_lax(k, stride, padding, dilation, h, w):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
+@needs_onednn
+def test_kernels_that_change_between_calls_are_reordered_again():
+  # The library reuses a kernel's reordered copy while the bytes at its address are
+  # unchanged: a scan whose kernel changes every step (a new value, likely in the same
+  # buffer) must still convolve with each step's kernel; calls with the same kernel twice
+  # (the second a cache hit) must agree too.
+  rng = np.random.default_rng(11)
+  x = jnp.asarray(rng.normal(size=(1, 12, 16, 32)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(3, 3, 32, 32)), jnp.float32)
+
+  def sweep(conv):
+    def body(carry, i):
+      k = kernel * (1.0 + i) + carry
+      return carry + 1.0, (conv(x, k), conv(x, k))
+    return jax.lax.scan(body, jnp.float32(0), jnp.arange(4, dtype=jnp.float32))[1]
+
+  def ours(a, k):
+    with layers.conv_backend("onednn"):
+      return layers.conv(a, k)
+
+  got = jax.jit(lambda: sweep(ours))()
+  want = jax.jit(lambda: sweep(lambda a, k: _lax_conv(a, k, 1, 1, 1)))()
+  for a, b in zip(got, want):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3)
+  assert not np.allclose(got[0][0], got[0][1])
+
+
 @pytest.mark.parametrize("backend", [
     "xla", pytest.param("onednn", marks=needs_onednn)])
 def test_conv_add_and_gradients_match_lax(backend):

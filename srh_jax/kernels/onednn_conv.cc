@@ -8,7 +8,8 @@
 //   srh_onednn_conv_bwd_weights  x, dy                              -> dw (KH, KW, Ci, Co)
 // float32 or bfloat16, all operands of one type (bf16 accumulates in f32 inside oneDNN).
 // Dilations are PyTorch's (1 = none). Primitives are built once per shape and cached;
-// oneDNN may keep the weights in a blocked layout, so they are reordered on each call.
+// oneDNN may keep the weights in a blocked layout, into which they are reordered once per
+// primitive, address and content (`ReorderedWeights`).
 #include <cstdint>
 #include <cstring>
 #include <exception>
@@ -142,6 +143,49 @@ const Plan& GetPlan(Kind kind, memory::data_type type, const memory::dims& src,
 }
 
 // `add`, for kForwardAdd only: the addend, which XLA places in the output's buffer.
+// A plan's weights in its own layout, and the user's bytes they were reordered from.
+struct Reordered {
+  std::vector<char> user, blocked;
+};
+
+// The reordered weights of `plan` for the HWIO weights at `wei`, kept per plan and address and
+// reused while the bytes there are unchanged (compared on every call). A scan's kernels are the
+// same at every disparity step, so each is reordered once rather than on each of its calls
+// (12% of a 256x512 evaluation). Beyond kCacheBytes the cache is dropped and starts again;
+// entries in use stay alive through their shared_ptr.
+std::shared_ptr<const Reordered> ReorderedWeights(const Plan& plan, const void* wei,
+                                                  dnnl::stream& stream) {
+  constexpr size_t kCacheBytes = size_t{64} << 20;
+  static std::mutex mutex;
+  static std::map<std::pair<const Plan*, const void*>, std::shared_ptr<const Reordered>> cache;
+  static size_t bytes = 0;
+  const size_t user_size = plan.user_weights.get_size(), size = plan.weights.get_size();
+  std::lock_guard<std::mutex> lock(mutex);
+  auto found = cache.find({&plan, wei});
+  if (found != cache.end() && std::memcmp(found->second->user.data(), wei, user_size) == 0) {
+    return found->second;
+  }
+  auto fresh = std::make_shared<Reordered>();
+  fresh->user.assign(static_cast<const char*>(wei), static_cast<const char*>(wei) + user_size);
+  fresh->blocked.resize(size);
+  auto& eng = Engine();
+  memory user_w(plan.user_weights, eng, const_cast<void*>(wei));
+  memory wei_m(plan.weights, eng, fresh->blocked.data());
+  plan.weights_reorder.execute(stream, user_w, wei_m);
+  stream.wait();
+  if (found != cache.end()) {
+    found->second = fresh;  // the same plan: the same sizes
+    return fresh;
+  }
+  if (bytes + user_size + size > kCacheBytes) {
+    cache.clear();
+    bytes = 0;
+  }
+  bytes += user_size + size;
+  cache[{&plan, wei}] = fresh;
+  return fresh;
+}
+
 ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, const ffi::AnyBuffer* add,
                ffi::Result<ffi::AnyBuffer> out, Geometry g) {
   memory::data_type type;
@@ -184,10 +228,13 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, const ffi::AnyBuff
     memory dst_m(plan.dst, eng, dst);
     memory user_w(plan.user_weights, eng, wei);
     memory wei_m = user_w;
-    if (plan.reorder) {
+    std::shared_ptr<const Reordered> reordered;  // read weights: kept alive while in use
+    if (plan.reorder && kind == kBackwardWeights) {
       if (blocked.size() < plan.weights.get_size()) blocked.resize(plan.weights.get_size());
       wei_m = memory(plan.weights, eng, blocked.data());
-      if (kind != kBackwardWeights) plan.weights_reorder.execute(stream, user_w, wei_m);
+    } else if (plan.reorder) {
+      reordered = ReorderedWeights(plan, wei, stream);
+      wei_m = memory(plan.weights, eng, const_cast<char*>(reordered->blocked.data()));
     }
     memory scratch_m(plan.scratchpad, eng, scratch.data());
     if (add && add->untyped_data() != dst) {

@@ -258,8 +258,8 @@ def conv_transpose(x, kernel, stride, padding, output_padding=0):
 # keeps that convolution's output the size of x.
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
 def _onednn_conv_transpose(x, kernel, out, stride, padding):
-  return onednn.conv_backward_data(x, jnp.swapaxes(kernel, -1, -2), x.shape[:1] + out + kernel.shape[-1:],
-                                   stride, padding, 1)
+  shape = x.shape[:1] + out + kernel.shape[-1:]
+  return onednn.conv_backward_data(x, jnp.swapaxes(kernel, -1, -2), shape, stride, padding, 1)
 
 
 def _onednn_conv_transpose_fwd(x, kernel, out, stride, padding):

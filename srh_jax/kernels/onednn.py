@@ -5,8 +5,9 @@ XLA:CPU runs convolutions in YNNPACK, which reaches 100-150 GFLOP/s on this mode
 PyTorch uses) ran the float32 forwards 1.45x and forward plus gradients 2.0x as fast, and it
 runs bfloat16 ones on the AMX units, which XLA:CPU does not reach
 (benchmarks/results/conv_backends.md, docs/benchmarks.md). `onednn_conv.cc` wraps
-oneDNN's forward, backward-data and backward-weights convolutions as FFI handlers;
-`srh_jax.models.layers.conv` calls them when the convolution backend is "onednn".
+oneDNN's forward (also with an addend, its sum post-op), backward-data and backward-weights
+convolutions as FFI handlers; `srh_jax.models.layers.conv` calls them when the convolution
+backend is "onednn", and `layers.conv_transpose` runs transposed convolutions as backward data.
 
 Building needs a C++17 compiler (`$CXX`, default `c++`) and oneDNN's headers and library:
 Debian/Ubuntu `apt-get install libdnnl-dev`, or `ONEDNN_ROOT` set to a prefix holding

@@ -5,8 +5,9 @@ are git revisions, checked out as temporary worktrees, or "." for the working tr
 round runs one fresh process per side (the order flips every round) that compiles the
 pass, runs it once, then --runs timed times, and prints its median; then the per-round
 ratios and their median. Each tree builds its own oneDNN library (the cache keys on the
-source). The pass is `benchmarks.common`'s, with the project's defaults (conv_backend
-"auto", the training config's remat step and feature remat).
+source). The pass is `benchmarks.common`'s, compiled as the project compiles it
+(`common.compile_pass`), with its defaults (conv_backend "auto", the training config's remat
+step and feature remat).
 
   PYTHONPATH=. python benchmarks/ab_commits.py --a HEAD~1 --b . --mode eval --rounds 4
 """
@@ -29,8 +30,7 @@ train = mode == "train"
 model = common.make_model("srh", 192, "streaming", "step" if train else "none", "float32",
                           remat_features=train)
 fn, args = common.pass_args(model, mode, 1, height, width, common.init_variables(model))
-options = common.host_memory.CPU_MEMORY_SCHEDULER if train else None
-compiled = jax.jit(fn, compiler_options=options).lower(*args).compile()
+compiled = common.compile_pass(fn, args, mode)
 jax.block_until_ready(compiled(*args))
 walls = []
 for _ in range(runs):
@@ -63,14 +63,14 @@ def main():
                                               text=True).strip())
   with tempfile.TemporaryDirectory() as tmp:
     trees = {}
-    for side, rev in (("a", args.a), ("b", args.b)):
-      if rev == ".":
-        trees[side] = root
-      else:
-        trees[side] = pathlib.Path(tmp) / side
-        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", "-q",
-                        str(trees[side]), rev], check=True)
     try:
+      for side, rev in (("a", args.a), ("b", args.b)):
+        if rev == ".":
+          trees[side] = root
+        else:
+          trees[side] = pathlib.Path(tmp) / side
+          subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", "-q",
+                          str(trees[side]), rev], check=True)
       walls = {"a": [], "b": []}
       print(f"a = {args.a}, b = {args.b}: {args.mode} {args.size}, median of {args.runs} "
             "runs per process")
@@ -85,10 +85,11 @@ def main():
             f"{statistics.median(ratios):.3f} ({sum(x < 1 for x in ratios)} of {args.rounds} "
             "below 1)")
     finally:
-      for side, tree in trees.items():
+      for tree in trees.values():
         if tree != root:
           subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(tree)],
                          check=False)
+      subprocess.run(["git", "-C", str(root), "worktree", "prune"], check=False)
 
 
 if __name__ == "__main__":

@@ -57,18 +57,17 @@ def test_conv_and_gradients_match_lax(k, stride, padding, dilation, h, w):
 @needs_onednn
 def test_kernels_that_change_between_calls_are_reordered_again():
   # The library reuses a kernel's reordered copy while the bytes at its address are
-  # unchanged: a scan whose kernel changes every step (a new value, likely in the same
-  # buffer) must still convolve with each step's kernel; calls with the same kernel twice
-  # (the second a cache hit) must agree too.
+  # unchanged. Here the kernel is the scan's carry, updated in place at one address, so it
+  # changes between calls there; each step also convolves a second input with it (a cache
+  # hit on the same bytes). Checked: removing the byte comparison fails this test.
   rng = np.random.default_rng(11)
-  x = jnp.asarray(rng.normal(size=(1, 12, 16, 32)), jnp.float32)
+  x = jnp.asarray(rng.normal(size=(2, 1, 12, 16, 32)), jnp.float32)
   kernel = jnp.asarray(rng.normal(size=(3, 3, 32, 32)), jnp.float32)
 
   def sweep(conv):
-    def body(carry, i):
-      k = kernel * (1.0 + i) + carry
-      return carry + 1.0, (conv(x, k), conv(x, k))
-    return jax.lax.scan(body, jnp.float32(0), jnp.arange(4, dtype=jnp.float32))[1]
+    def body(k, _):
+      return k * 1.5 + 0.25, (conv(x[0], k), conv(x[1], k))
+    return jax.lax.scan(body, kernel, None, length=4)[1]
 
   def ours(a, k):
     with layers.conv_backend("onednn"):
@@ -78,7 +77,6 @@ def test_kernels_that_change_between_calls_are_reordered_again():
   want = jax.jit(lambda: sweep(lambda a, k: _lax_conv(a, k, 1, 1, 1)))()
   for a, b in zip(got, want):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3)
-  assert not np.allclose(got[0][0], got[0][1])
 
 
 @pytest.mark.parametrize("backend", [
@@ -95,16 +93,22 @@ def test_conv_add_and_gradients_match_lax(backend):
 
   def ours(a, b, c):
     with layers.conv_backend(backend):
-      return layers.conv(a, b, 2, 1, 1, add=c), 2 * c
+      y = layers.conv(a, b, 2, 1, 1, add=c)
+      return y, c, c * y[0, 0, 0, 0]  # z itself, and z read after the convolution
 
-  (got, twice), got_vjp = jax.vjp(ours, x, kernel, z)
+  (got, same, scaled), got_vjp = jax.vjp(ours, x, kernel, z)
   if backend == "onednn":
     assert "srh_onednn_conv_fwd_add" in jax.jit(ours).lower(x, kernel, z).as_text()
-  np.testing.assert_allclose(jax.jit(ours)(x, kernel, z)[1], 2 * np.asarray(z))
-  np.testing.assert_allclose(twice, 2 * np.asarray(z))
+  jitted = jax.jit(ours)(x, kernel, z)
+  np.testing.assert_array_equal(jitted[1], z)
+  np.testing.assert_allclose(jitted[2], np.asarray(z) * float(want[0, 0, 0, 0]), rtol=1e-5)
+  np.testing.assert_array_equal(same, z)
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
-  for a, b in zip(jax.jit(got_vjp)((g, jnp.zeros_like(g))), want_vjp(g)):
+  zero = jnp.zeros_like(g)
+  for a, b in zip(jax.jit(got_vjp)((g, zero, zero)), want_vjp(g)):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+  with pytest.raises(ValueError, match="addend's shape"):
+    ours(x, kernel, z[:, :4])
 
 
 @needs_onednn

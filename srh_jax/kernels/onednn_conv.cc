@@ -1,6 +1,6 @@
 // 2D convolutions on channels-last maps through oneDNN, as XLA FFI handlers for the CPU.
 //
-// Three handlers share one geometry (the forward convolution's strides, paddings and
+// Four handlers share one geometry (the forward convolution's strides, paddings and
 // dilations):
 //   srh_onednn_conv_fwd          x (B, H, W, Ci), w (KH, KW, Ci, Co) -> y (B, Ho, Wo, Co)
 //   srh_onednn_conv_fwd_add      x, w, z (B, Ho, Wo, Co)            -> y + z, in z's buffer
@@ -142,7 +142,6 @@ const Plan& GetPlan(Kind kind, memory::data_type type, const memory::dims& src,
   return *plan;
 }
 
-// `add`, for kForwardAdd only: the addend, which XLA places in the output's buffer.
 // A plan's weights in its own layout, and the user's bytes they were reordered from.
 struct Reordered {
   std::vector<char> user, blocked;
@@ -151,8 +150,10 @@ struct Reordered {
 // The reordered weights of `plan` for the HWIO weights at `wei`, kept per plan and address and
 // reused while the bytes there are unchanged (compared on every call). A scan's kernels are the
 // same at every disparity step, so each is reordered once rather than on each of its calls
-// (12% of a 256x512 evaluation). Beyond kCacheBytes the cache is dropped and starts again;
-// entries in use stay alive through their shared_ptr.
+// (12% of a 256x512 evaluation). Where the weights change on every call (training steps) each
+// call misses and reorders as before, and stale entries pile up until the cache passes
+// kCacheBytes, when it is dropped and starts again. Entries are immutable; those in use stay
+// alive through their shared_ptr.
 std::shared_ptr<const Reordered> ReorderedWeights(const Plan& plan, const void* wei,
                                                   dnnl::stream& stream) {
   constexpr size_t kCacheBytes = size_t{64} << 20;
@@ -160,11 +161,14 @@ std::shared_ptr<const Reordered> ReorderedWeights(const Plan& plan, const void* 
   static std::map<std::pair<const Plan*, const void*>, std::shared_ptr<const Reordered>> cache;
   static size_t bytes = 0;
   const size_t user_size = plan.user_weights.get_size(), size = plan.weights.get_size();
-  std::lock_guard<std::mutex> lock(mutex);
-  auto found = cache.find({&plan, wei});
-  if (found != cache.end() && std::memcmp(found->second->user.data(), wei, user_size) == 0) {
-    return found->second;
+  const std::pair<const Plan*, const void*> key = {&plan, wei};
+  std::shared_ptr<const Reordered> entry;
+  {
+    std::lock_guard<std::mutex> lock(mutex);
+    auto found = cache.find(key);
+    if (found != cache.end()) entry = found->second;
   }
+  if (entry && std::memcmp(entry->user.data(), wei, user_size) == 0) return entry;
   auto fresh = std::make_shared<Reordered>();
   fresh->user.assign(static_cast<const char*>(wei), static_cast<const char*>(wei) + user_size);
   fresh->blocked.resize(size);
@@ -173,6 +177,8 @@ std::shared_ptr<const Reordered> ReorderedWeights(const Plan& plan, const void* 
   memory wei_m(plan.weights, eng, fresh->blocked.data());
   plan.weights_reorder.execute(stream, user_w, wei_m);
   stream.wait();
+  std::lock_guard<std::mutex> lock(mutex);
+  auto found = cache.find(key);
   if (found != cache.end()) {
     found->second = fresh;  // the same plan: the same sizes
     return fresh;
@@ -182,10 +188,11 @@ std::shared_ptr<const Reordered> ReorderedWeights(const Plan& plan, const void* 
     bytes = 0;
   }
   bytes += user_size + size;
-  cache[{&plan, wei}] = fresh;
+  cache.emplace(key, fresh);
   return fresh;
 }
 
+// `add`, for kForwardAdd only: the addend, which XLA places in the output's buffer.
 ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, const ffi::AnyBuffer* add,
                ffi::Result<ffi::AnyBuffer> out, Geometry g) {
   memory::data_type type;

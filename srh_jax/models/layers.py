@@ -121,6 +121,10 @@ def conv(x, kernel, stride=1, padding=1, dilation=1, add=None):
     backend = "xla"
   if add is None:
     return _conv_vjp(x, kernel, stride, padding, dilation, backend)
+  out = jax.eval_shape(functools.partial(_conv, stride=stride, padding=padding,
+                                         dilation=dilation), x, kernel).shape
+  if add.shape != out:
+    raise ValueError(f"conv: the addend's shape {add.shape} is not the output's {out}")
   return _conv_add_vjp(x, kernel, add.astype(x.dtype), stride, padding, dilation, backend)
 
 
@@ -207,7 +211,7 @@ class Conv(nn.Module):
     that x lacks, whose share of the convolution is computed elsewhere and given as `add`
     (B, *spatial', features), which is added to the output."""
     ks = tuple(self.kernel_size)
-    parts = x if isinstance(x, tuple) else (x,)
+    parts = x if type(x) is tuple else (x,)  # pylint: disable=unidiomatic-typecheck
     cin = skipped_inputs + sum(part.shape[-1] for part in parts)
     kernel = self.param("kernel", conv_kernel_init, ks + (cin, self.features))
     y, start = add, skipped_inputs

@@ -22,8 +22,8 @@ import tempfile
 
 # Run in each tree with its own benchmarks.common: prints the median wall seconds.
 WORKER = """
-import sys, time, jax, numpy as np
-from benchmarks import common
+import sys
+from benchmarks import common, speed
 mode, size, runs = sys.argv[1], sys.argv[2], int(sys.argv[3])
 height, width = common.parse_size(size)
 train = mode == "train"
@@ -31,13 +31,7 @@ model = common.make_model("srh", 192, "streaming", "step" if train else "none", 
                           remat_features=train)
 fn, args = common.pass_args(model, mode, 1, height, width, common.init_variables(model))
 compiled = common.compile_pass(fn, args, mode)
-jax.block_until_ready(compiled(*args))
-walls = []
-for _ in range(runs):
-  start = time.perf_counter()
-  jax.block_until_ready(compiled(*args))
-  walls.append(time.perf_counter() - start)
-print(float(np.median(walls)))
+print(speed.timed(compiled, args, 1, runs)[0])
 """
 
 

@@ -122,16 +122,14 @@ def conv(x, kernel, stride, padding, dilation, add=None):
   """`jax.lax.conv_general_dilated` with PyTorch's integer geometry, channels-last.
 
   x: (B, H, W, Cin); kernel: (KH, KW, Cin, Cout) of the same dtype -> (B, Ho, Wo, Cout).
-  add: None, or an array of the output's shape and dtype that oneDNN adds as it writes the
-  output (its sum post-op, in add's buffer), saving XLA a pass over both.
+  add: None, or an array of the output's shape and dtype (`jax.ffi.ffi_call` checks, as its
+  buffer becomes the output's) that oneDNN adds as it writes the output (its sum post-op),
+  saving XLA a pass over both.
   """
   out = (x.shape[0], *[(n + 2 * padding - dilation * (k - 1) - 1) // stride + 1
                        for n, k in zip(x.shape[1:3], kernel.shape[:2])], kernel.shape[-1])
   if add is None:
     return _call("srh_onednn_conv_fwd", out, x.dtype, (x, kernel), stride, padding, dilation)
-  if add.shape != out or add.dtype != x.dtype:
-    raise ValueError(f"onednn conv: the addend is {add.dtype}{list(add.shape)}, the output "
-                     f"{x.dtype}{list(out)}")
   return _call("srh_onednn_conv_fwd_add", out, x.dtype, (x, kernel, add), stride, padding,
                dilation, aliases={2: 0})
 

@@ -240,10 +240,10 @@ def conv_transpose(x, kernel, stride, padding, output_padding=0):
   nd = kernel.ndim - 2
   ks = kernel.shape[:nd]
   kernel = kernel.astype(x.dtype)
-  out = tuple((n - 1) * stride - 2 * padding + k + output_padding
-              for n, k in zip(x.shape[1:-1], ks))
   if (_conv_backend.get() == "onednn" and onednn.supports(x, kernel)
       and output_padding < stride):
+    out = tuple((n - 1) * stride - 2 * padding + k + output_padding
+                for n, k in zip(x.shape[1:-1], ks))
     return _onednn_conv_transpose(x, kernel, out, stride, padding)
   if nd == 2 and ks == (4, 4) and stride == 2 and padding == 1 and not output_padding:
     return _conv_transpose_4x4_s2(x, kernel)

@@ -8,9 +8,13 @@ srh_jax/reference/srhnet_pytorch_state_dict.txt, each prefixed 'module.' (saved 
 DataParallel). The conversion moves convolution weights from (out, in, kh, kw) to
 (kh, kw, in, out); transposed-convolution weights from (in, out, kh, kw) to
 (kh, kw, in, out), unflipped, since `layers.conv_transpose` flips the kernel itself;
-BatchNorm running statistics to `batch_stats`. The release's `cov_prob` is our `head1`
-(the training-only head) and `cov_prob1` our `head2`. The two modules the release's
-forward pass never calls (`conv_start` and `gru_f.conv_start`) are dropped and reported.
+BatchNorm running statistics to `batch_stats`. The heads (SPEC rows 9 and 16):
+`gru_f.cov_prob1` becomes `aggregator/head1`, applied to rem1 (the first hourglass), whose
+output is the first training disparity and is not computed in evaluation;
+`gru_f.cov_prob` (no suffix) becomes `aggregator/head2`, applied to g (the second
+hourglass), the evaluation disparity and the second training one. Both have the same
+shapes, so a swapped pairing would load silently. The two modules the release's forward
+pass never calls (`conv_start` and `gru_f.conv_start`) are dropped and reported.
 
 torch is an optional extra (`pip install .[torch]`), imported only to read the .pth file;
 `convert_state_dict` itself takes any mapping of arrays.
@@ -49,10 +53,11 @@ _MODULE_RULES = (
     (r"gru_f\.(deconv\w+)\.conv1\.conv", lambda m: f"aggregator/{m[1]}/conv1/deconv"),
     (r"gru_f\.(deconv\w+|conv[12]b)\.(conv[12])\.(conv|gn)",
      lambda m: f"aggregator/{m[1]}/{m[2]}/{m[3]}"),
-    (r"gru_f\.cov_prob(1?)\.0\.(conv|gn)",
-     lambda m: f"aggregator/head{2 if m[1] else 1}/basic/{m[2]}"),
-    (r"gru_f\.cov_prob(1?)\.1", lambda m: f"aggregator/head{2 if m[1] else 1}/conv"),
+    # cov_prob1 is the release's head on rem1 (our head1), cov_prob its head on g (head2).
+    (r"gru_f\.cov_prob(1?)\.0\.(conv|gn)", lambda m: f"aggregator/{_HEADS[m[1]]}/basic/{m[2]}"),
+    (r"gru_f\.cov_prob(1?)\.1", lambda m: f"aggregator/{_HEADS[m[1]]}/conv"),
 )
+_HEADS = {"1": "head1", "": "head2"}
 _CONV_BN = {"0": "conv", "1": "bn"}
 
 

@@ -204,7 +204,10 @@ def test_convgru_cell(converted, torch_side):
     _close(ours, _nhwc(cell(torch.from_numpy(_nchw(x)), torch.from_numpy(_nchw(h)))))
 
 
-@pytest.mark.parametrize("release, ours", [("cov_prob", "head1"), ("cov_prob1", "head2")])
+# SPEC rows 9 and 16: cov_prob1 is applied to rem1 (our head1, the first training output),
+# cov_prob to g (our head2, the evaluation output). tests/test_release_parity.py checks the
+# wiring through the whole network.
+@pytest.mark.parametrize("release, ours", [("cov_prob1", "head1"), ("cov_prob", "head2")])
 def test_heads(converted, torch_side, release, ours):
   torch, load = torch_side
   nn_ = torch.nn

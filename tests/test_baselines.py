@@ -1,0 +1,34 @@
+"""Tests of srh_jax.baselines: hole filling by hand, SGBM on a pair with a known shift."""
+
+import numpy as np
+import pytest
+
+from srh_jax import baselines
+
+
+def test_fill_invalid_takes_the_smaller_neighbour():
+  disparity = np.array([[9, 5, 7, 3, 8], [1, 2, 3, 4, 5], [4, 4, 4, 4, 4]], np.float32)
+  valid = np.array([[0, 1, 0, 1, 0], [0, 0, 0, 0, 0], [1, 0, 0, 0, 0]], bool)
+  filled = baselines.fill_invalid(disparity, valid)
+  # Row 0: 9 (left of the first valid) -> 5; 7 between 5 and 3 -> 3; 8 right of the last -> 3.
+  np.testing.assert_array_equal(filled[0], [5, 5, 3, 3, 3])
+  np.testing.assert_array_equal(filled[1], [0, 0, 0, 0, 0])  # no valid pixel in the row
+  np.testing.assert_array_equal(filled[2], [4, 4, 4, 4, 4])
+
+
+def test_sgbm_recovers_a_constant_shift():
+  rng = np.random.default_rng(0)
+  shift = 11
+  texture = rng.integers(0, 256, (60, 106, 3)).astype(np.uint8)
+  texture = np.repeat(np.repeat(texture, 2, axis=0), 2, axis=1)[:, :200 + shift]
+  # left(x) = texture(x) = right(x - shift): disparity `shift` everywhere.
+  left, right = texture[:, :-shift], texture[:, shift:]
+  disparity = baselines.sgbm(left, right, max_disp=32)
+  assert disparity.shape == (120, 200) and disparity.dtype == np.float32
+  interior = disparity[10:-10, 40:-10]
+  assert np.mean(np.abs(interior - shift) < 0.5) > 0.95
+
+
+def test_sgbm_rejects_mismatched_inputs():
+  with pytest.raises(ValueError, match="uint8"):
+    baselines.sgbm(np.zeros((8, 8), np.uint8), np.zeros((8, 9), np.uint8))

@@ -1,5 +1,8 @@
 """Tests for srh_jax.data.io: files written byte by byte here, then read back."""
 
+import struct
+import zlib
+
 import cv2
 import numpy as np
 import pytest
@@ -97,7 +100,7 @@ def test_kitti_errors(tmp_path):
   cut = tmp_path / "cut.png"
   cv2.imwrite(str(tmp_path / "full.png"), np.arange(64 * 64, dtype=np.uint16).reshape(64, 64))
   cut.write_bytes((tmp_path / "full.png").read_bytes()[:40])
-  with pytest.raises(io.FormatError, match="cut.png: not a readable PNG"):
+  with pytest.raises(io.FormatError, match="cut.png: not a readable image"):
     io.read_kitti_disparity(cut)
 
 
@@ -174,3 +177,141 @@ def test_read_calib(tmp_path):
   with pytest.raises(io.FormatError,
                      match=r"broken.txt: missing calibration entries \['cam0', 'baseline'\]"):
     io.read_calib(tmp_path / "broken.txt")
+
+
+@pytest.mark.parametrize("big_endian", [False, True])
+def test_read_pfm_crlf_header(tmp_path, big_endian):
+  path = tmp_path / "crlf.pfm"
+  path.write_bytes(_pfm_bytes(DATA, b"\r\n", big_endian).replace(b"0\n", b"0\r\n", 1))
+  np.testing.assert_array_equal(io.read_pfm(path), DATA)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda b: b.replace(b"-1.0\n", b"-1.0\n\n"), "1 more than a 3x2x1 float32 image needs"),
+    (lambda b: b + b"\0\0\0\0", "4 more than"),
+    (lambda b: b.replace(b"-1.0", b"nan"), "bad PFM header"),
+    (lambda b: b.replace(b"-1.0", b"inf"), "bad PFM header"),
+    (lambda b: b.replace(b"-1.0", b"1e400"), "scale -1 .little-endian. or 1"),
+    (lambda b: b.replace(b"-1.0", b"-2.0"), "scale -1 .little-endian. or 1"),
+    (lambda b: b.replace(b"-1.0", b"+1.0"), "bad PFM header"),
+    (lambda b: b.replace(b"3 2", b"3 0"), "non-zero size"),
+    (lambda b: b.replace(b"3 2", b"100000 100000"), "truncated PFM file"),
+])
+def test_read_pfm_rejects_edited_headers(tmp_path, edit, match):
+  path = tmp_path / "edited.pfm"
+  path.write_bytes(edit(_pfm_bytes(DATA)))
+  with pytest.raises(io.FormatError, match="edited.pfm: .*" + match):
+    io.read_pfm(path)
+
+
+def _png_chunk(kind, body):
+  return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+def test_kitti_rejects_colour_and_alpha_16_bit(tmp_path):
+  colour = np.zeros((4, 5, 3), np.uint16)
+  colour[...] = (1000, 2000, 3000)  # B, G, R
+  cv2.imwrite(str(tmp_path / "colour.png"), colour)
+  with pytest.raises(io.FormatError, match="colour.png: a KITTI disparity map is a 1-channel "
+                     "16-bit PNG .colour type 0., this file is a 16-bit PNG of colour type 2"):
+    io.read_kitti_disparity(tmp_path / "colour.png")
+  cv2.imwrite(str(tmp_path / "alpha.png"), np.zeros((4, 5, 4), np.uint16))
+  with pytest.raises(io.FormatError, match="alpha.png: .*colour type 6"):
+    io.read_disparity(tmp_path / "alpha.png")
+
+
+def test_png_header_claiming_huge_size_is_refused(tmp_path):
+  ihdr = struct.pack(">IIBBBBB", 100000, 100000, 8, 0, 0, 0, 0)
+  data = (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) +
+          _png_chunk(b"IDAT", zlib.compress(b"\0" * 64)) + _png_chunk(b"IEND", b""))
+  (tmp_path / "huge.png").write_bytes(data)
+  with pytest.raises(io.FormatError, match="huge.png: the PNG header claims 100000x100000"):
+    io.read_image(tmp_path / "huge.png")
+  (tmp_path / "crc.png").write_bytes(data[:29] + b"\0\0\0\0" + data[33:])
+  with pytest.raises(io.FormatError, match="crc.png: corrupt PNG header"):
+    io.read_mask(tmp_path / "crc.png")
+
+
+def test_truncated_jpeg_is_an_error_and_trailing_bytes_are_ignored(tmp_path):
+  image = np.random.default_rng(0).integers(0, 255, (32, 48, 3), np.uint8)
+  ok, encoded = cv2.imencode(".jpg", image)
+  data = encoded.tobytes()
+  assert data.endswith(b"\xff\xd9")
+  (tmp_path / "full.jpg").write_bytes(data)
+  expected = io.read_image(tmp_path / "full.jpg")
+  (tmp_path / "extra.jpg").write_bytes(data + b"trailer")
+  np.testing.assert_array_equal(io.read_image(tmp_path / "extra.jpg"), expected)
+  for cut in (2, 100, len(data) // 2, len(data) - 2):
+    (tmp_path / "cut.jpg").write_bytes(data[:cut])
+    with pytest.raises(io.FormatError, match="cut.jpg: truncated"):
+      io.read_image(tmp_path / "cut.jpg")
+
+
+def _npy(header, payload):
+  header = header.encode()
+  header += b" " * (-(len(header) + 11) % 64) + b"\n"
+  return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header + payload
+
+
+@pytest.mark.parametrize("header, payload, match", [
+    ("{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000), }", b"",
+     r"says \(100000, 100000\) float32.*expected exactly 40000000000"),
+    ("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 2), }", bytes(20),
+     "holds 20 bytes of data; expected exactly 16"),
+    ("{'descr': '<c8', 'fortran_order': False, 'shape': (1, 1), }", bytes(8),
+     "dtype complex64; expected real numbers"),
+    ("{'descr': '|O', 'fortran_order': False, 'shape': (1, 1), }", bytes(8), "dtype object"),
+    ("{'descr': [('a', '<f4')], 'fortran_order': False, 'shape': (1, 1), }", bytes(4),
+     "expected real numbers"),
+    ("{'descr': '<f4', 'fortran_order': False, 'shape': (1, 1), ", bytes(4), "not a readable"),
+    ("{'descr': '<f4', 'fortran_order': False, 'shape': (-1, -4), }", bytes(16), "expected exa"),
+])
+def test_npy_header_checked_before_reading(tmp_path, header, payload, match):
+  (tmp_path / "d.npy").write_bytes(_npy(header, payload))
+  with pytest.raises(io.FormatError, match="d.npy: .*" + match):
+    io.read_disparity(tmp_path / "d.npy")
+
+
+def test_npy_fortran_order_and_big_endian(tmp_path):
+  values = np.array([[1, 2, 3], [4, 5, 6]], np.float32)
+  payload = values.T.astype(">f8").tobytes()  # column-major: the columns one after another
+  (tmp_path / "f.npy").write_bytes(
+      _npy("{'descr': '>f8', 'fortran_order': True, 'shape': (2, 3), }", payload))
+  np.testing.assert_array_equal(io.read_disparity(tmp_path / "f.npy")[0], values)
+
+
+def test_read_mask_rejects_colour(tmp_path):
+  cv2.imwrite(str(tmp_path / "colour.png"), np.full((3, 4, 3), (255, 0, 0), np.uint8))
+  with pytest.raises(io.FormatError, match=r"colour.png: expected a 1-channel 8-bit mask, this "
+                     r"file decodes to uint8 with shape \(3, 4, 3\)"):
+    io.read_mask(tmp_path / "colour.png")
+  cv2.imwrite(str(tmp_path / "grey.png"), np.array([[0, 255]], np.uint8))
+  np.testing.assert_array_equal(io.read_mask(tmp_path / "grey.png"), [[0, 255]])
+
+
+_CALIB = "cam0=[700 0 300; 0 700 200; 0 0 1]\ndoffs=0\nbaseline=100\nndisp=64\n"
+
+
+@pytest.mark.parametrize("text, match", [
+    (_CALIB.replace("baseline=100", "baseline=nan"), r"baseline='nan'; expected a finite number "
+     r"above 0"),
+    (_CALIB.replace("baseline=100", "baseline=-5"), "baseline='-5'"),
+    (_CALIB.replace("[700", "[0"), "cam0 focal length='0'"),
+    (_CALIB.replace("[700 0 300; 0 700 200; 0 0 1]", "[100]"), r"cam0='\[100\]'; expected a 3x3"),
+    (_CALIB + "baseline=200\n", ":5: baseline appears twice"),
+    (_CALIB.replace("ndisp=64", "ndisp=6.4"), "ndisp='6.4'"),
+    (_CALIB.replace("doffs=0", "doffs=inf"), "doffs='inf'; expected a finite number"),
+])
+def test_read_calib_rejects_bad_values(tmp_path, text, match):
+  (tmp_path / "calib.txt").write_text(text)
+  with pytest.raises(io.FormatError, match="calib.txt.*" + match):
+    io.read_calib(tmp_path / "calib.txt")
+
+
+def test_read_calib_crlf_and_binary(tmp_path):
+  (tmp_path / "calib.txt").write_bytes(_CALIB.replace("\n", "\r\n").encode())
+  calib = io.read_calib(tmp_path / "calib.txt")
+  assert (calib["focal_length"], calib["baseline"], calib["ndisp"]) == (700.0, 100.0, 64)
+  (tmp_path / "binary.txt").write_bytes(b"cam0=\xff\xfe")
+  with pytest.raises(io.FormatError, match="binary.txt: not a text file .byte 5"):
+    io.read_calib(tmp_path / "binary.txt")

@@ -5,82 +5,35 @@ Formats (see DATA.md):
     bottom-to-top. Scene Flow, Middlebury and ETH3D store disparity in it; +inf marks pixels
     without ground truth.
   * KITTI disparity: uint16 PNG holding round(d * 256), 0 = no ground truth.
-  * 8-bit PNG/JPEG images, grey or colour.
+  * 8-bit PNG/JPEG images, grey or colour (other formats OpenCV reads are handed to it).
+  * .npy disparities of real numbers; Middlebury / ETH3D calib.txt.
 
 Every reader raises `FileNotFoundError` for a missing file and `FormatError` (a `ValueError`)
-naming the file and what is wrong with it for a truncated or wrong-format one.
+naming the file and saying what was expected for anything wrong with it. The checks run before
+anything is decoded or allocated (`headers` holds them, one function per format), so a truncated,
+padded, forged or wrong-format file is an error, never a silently different array.
 
 Example:
   disparity, valid = io.read_disparity("FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm")
 """
 
+import math
 import os
 
 import cv2
 import numpy as np
 
-# The longest header PFM allows is three short lines; 256 bytes is ample.
-_PFM_HEADER_BYTES = 256
+from srh_jax.data import headers
+
+FormatError = headers.FormatError
+MAX_PIXELS = headers.MAX_PIXELS
 
 
-class FormatError(ValueError):
-  """A file exists but does not hold what its format promises."""
-
-
-def _check_exists(path):
+def _read_bytes(path):
   if not os.path.isfile(path):
     raise FileNotFoundError(f"No such file: {path}")
-
-
-def _parse_pfm_header(path):
-  """Reads and checks a PFM header.
-
-  Args:
-    path: file path.
-
-  Returns:
-    (channels, height, width, little_endian, data_offset, standard_layout), the last True when
-    the header has OpenCV's three-line layout.
-
-  Raises:
-    FormatError: the header is not PFM or the file is shorter than the header says.
-  """
   with open(path, "rb") as f:
-    head = f.read(_PFM_HEADER_BYTES)
-  # The header is three whitespace-separated tokens after the magic; some writers put all four
-  # on one line, so tokenise on whitespace rather than on lines.
-  tokens = []
-  pos = 0
-  while len(tokens) < 4:
-    while pos < len(head) and head[pos:pos + 1].isspace():
-      pos += 1
-    start = pos
-    while pos < len(head) and not head[pos:pos + 1].isspace():
-      pos += 1
-    if start == pos:
-      raise FormatError(f"{path}: not a PFM file (incomplete header {head[:40]!r})")
-    tokens.append(head[start:pos])
-  # Exactly one whitespace byte separates the header from the data.
-  data_offset = pos + 1
-  magic, width, height, scale = tokens
-  if magic not in (b"PF", b"Pf"):
-    raise FormatError(f"{path}: not a PFM file (starts with {head[:8]!r}, expected 'PF' or 'Pf')")
-  try:
-    width, height, scale = int(width), int(height), float(scale)
-  except ValueError:
-    raise FormatError(f"{path}: bad PFM header {b' '.join(tokens)!r}") from None
-  if width <= 0 or height <= 0 or scale == 0:
-    raise FormatError(
-        f"{path}: bad PFM header {b' '.join(tokens)!r} (size and scale must be non-zero)")
-  channels = 3 if magic == b"PF" else 1
-  expected = data_offset + 4 * channels * width * height
-  actual = os.path.getsize(path)
-  if actual < expected:
-    raise FormatError(
-        f"{path}: truncated PFM file: a {width}x{height}x{channels} float32 image needs "
-        f"{expected} bytes, the file has {actual}")
-  standard_layout = head[:data_offset].count(b"\n") == 3 and head[2:3] == b"\n"
-  return channels, height, width, scale < 0, data_offset, standard_layout
+    return f.read()
 
 
 def read_pfm(path):
@@ -94,25 +47,11 @@ def read_pfm(path):
     top row first, values (inf included) as stored.
   """
   path = os.fspath(path)
-  _check_exists(path)
-  channels, height, width, little_endian, data_offset, standard_layout = _parse_pfm_header(path)
-  image = cv2.imread(path, cv2.IMREAD_UNCHANGED) if standard_layout else None
-  if image is None:
-    # OpenCV rejects headers written on one line; the header has been checked above, so decode
-    # the data directly.
-    with open(path, "rb") as f:
-      f.seek(data_offset)
-      data = np.frombuffer(f.read(4 * channels * height * width), "<f4" if little_endian else ">f4")
-    image = np.flipud(data.reshape((height, width, channels)))
-    if channels == 1:
-      image = image[..., 0]
-  elif channels == 3:
-    # OpenCV returns colour images in BGR order.
-    image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-  if image.shape[:2] != (height, width):
-    raise FormatError(
-        f"{path}: decoded shape {image.shape} does not match the header {height}x{width}")
-  return np.ascontiguousarray(image, dtype=np.float32)
+  data = _read_bytes(path)
+  channels, height, width, little_endian, offset = headers.pfm(path, data)
+  image = np.frombuffer(data, "<f4" if little_endian else ">f4", offset=offset)
+  image = np.flipud(image.reshape((height, width, channels)))
+  return np.ascontiguousarray(image[..., 0] if channels == 1 else image, np.float32)
 
 
 def write_pfm(path, array, *, little_endian=True):
@@ -131,21 +70,40 @@ def write_pfm(path, array, *, little_endian=True):
   if not (array.ndim == 2 or (array.ndim == 3 and array.shape[-1] == 3)):
     raise ValueError(
         f"write_pfm({path}): expected an (H, W) or (H, W, 3) array, got shape {array.shape}")
-  if little_endian:
-    ok, encoded = cv2.imencode(".pfm",
-                               cv2.cvtColor(array, cv2.COLOR_RGB2BGR) if array.ndim == 3 else array)
-    if not ok:
-      raise OSError(
-          f"write_pfm: OpenCV could not encode an array of shape {array.shape} for {path}")
-    with open(path, "wb") as f:
-      f.write(encoded.tobytes())
-    return
-  # OpenCV writes only little-endian PFM.
   magic = b"PF" if array.ndim == 3 else b"Pf"
   height, width = array.shape[:2]
   with open(path, "wb") as f:
-    f.write(b"%s\n%d %d\n1.0\n" % (magic, width, height))
-    f.write(np.flipud(array).astype(">f4").tobytes())
+    f.write(b"%s\n%d %d\n%s\n" % (magic, width, height, b"-1.0" if little_endian else b"1.0"))
+    f.write(np.flipud(array).astype("<f4" if little_endian else ">f4").tobytes())
+
+
+def _decode_image(path):
+  """Reads an image file after the checks its format allows.
+
+  Args:
+    path: file path.
+
+  Returns:
+    (array as OpenCV decodes it unchanged: (H, W) or (H, W, C) in BGR(A) order, the PNG header
+    (width, height, bit_depth, colour_type) or None for other formats).
+  """
+  data = _read_bytes(path)
+  png, size = None, None
+  if data.startswith(headers.PNG_SIGNATURE):
+    png = headers.png(path, data)
+    size = png[:2]
+  elif data.startswith(headers.JPEG_SIGNATURE):
+    size = headers.jpeg(path, data)
+  try:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+  except cv2.error as e:
+    raise FormatError(f"{path}: OpenCV cannot decode this image ({e.err})") from None
+  if image is None:
+    raise FormatError(f"{path}: not a readable image (truncated or wrong format)")
+  if size is not None and image.shape[1::-1] != size:
+    raise FormatError(f"{path}: decoded {image.shape[1]}x{image.shape[0]}, the header says "
+                      f"{size[0]}x{size[1]}")
+  return image, png
 
 
 def read_kitti_disparity(path):
@@ -158,14 +116,12 @@ def read_kitti_disparity(path):
     (disparity float32 (H, W) with 0 where invalid, valid bool (H, W)).
   """
   path = os.fspath(path)
-  _check_exists(path)
-  raw = cv2.imread(path, cv2.IMREAD_ANYDEPTH)
-  if raw is None:
-    raise FormatError(f"{path}: not a readable PNG (truncated or wrong format)")
-  if raw.dtype != np.uint16 or raw.ndim != 2:
-    raise FormatError(
-        f"{path}: a KITTI disparity map is a 1-channel 16-bit PNG, this file decodes to "
-        f"{raw.dtype} with shape {raw.shape}")
+  raw, png = _decode_image(path)
+  # From the header, not the decoded array: OpenCV can turn colour into grey on the way.
+  if png is None or png[2:] != (16, 0):
+    found = "not a PNG" if png is None else f"a {png[2]}-bit PNG of colour type {png[3]}"
+    raise FormatError(f"{path}: a KITTI disparity map is a 1-channel 16-bit PNG (colour type "
+                      f"0), this file is {found}")
   valid = raw > 0
   return raw.astype(np.float32) / 256.0, valid
 
@@ -209,7 +165,7 @@ def read_disparity(path):
 
   Args:
     path: a .pfm (Scene Flow, Middlebury, ETH3D; non-finite = no ground truth), .png (KITTI
-      16-bit encoding) or .npy ((H, W) array; non-finite = no ground truth) file.
+      16-bit encoding) or .npy ((H, W) array of real numbers; non-finite = no ground truth) file.
 
   Returns:
     (disparity float32 (H, W) with 0 where invalid, valid bool (H, W)).
@@ -224,11 +180,10 @@ def read_disparity(path):
   elif ext == ".png":
     return read_kitti_disparity(path)
   elif ext == ".npy":
-    _check_exists(path)
-    try:
-      disparity = np.load(path)
-    except ValueError as e:
-      raise FormatError(f"{path}: not a readable .npy file ({e})") from None
+    data = _read_bytes(path)
+    shape, fortran_order, dtype, offset = headers.npy(path, data)
+    disparity = np.frombuffer(data, dtype, offset=offset).reshape(
+        shape, order="F" if fortran_order else "C")
     if disparity.ndim != 2:
       raise FormatError(f"{path}: expected an (H, W) disparity array, got shape {disparity.shape}")
     disparity = disparity.astype(np.float32)
@@ -248,10 +203,7 @@ def read_image(path):
     uint8 array (H, W, 3) in RGB order (grey images are repeated over the channels).
   """
   path = os.fspath(path)
-  _check_exists(path)
-  image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-  if image is None:
-    raise FormatError(f"{path}: not a readable image (truncated or wrong format)")
+  image, _ = _decode_image(path)
   if image.dtype != np.uint8:
     raise FormatError(f"{path}: expected an 8-bit image, got {image.dtype}")
   if image.ndim == 2:
@@ -261,7 +213,7 @@ def read_image(path):
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
   if image.shape[-1] == 4:
     return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
-  raise FormatError(f"{path}: unexpected channel count {image.shape[-1]}")
+  raise FormatError(f"{path}: unexpected channel count {image.shape[-1]}; expected 1, 3 or 4")
 
 
 def read_mask(path):
@@ -274,15 +226,23 @@ def read_mask(path):
     uint8 array (H, W) of the stored values.
   """
   path = os.fspath(path)
-  _check_exists(path)
-  mask = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-  if mask is None:
-    raise FormatError(f"{path}: not a readable image (truncated or wrong format)")
-  if mask.ndim == 3:
-    mask = mask[..., 0]
-  if mask.dtype != np.uint8:
-    raise FormatError(f"{path}: expected an 8-bit mask, got {mask.dtype}")
+  mask, _ = _decode_image(path)
+  if mask.dtype != np.uint8 or mask.ndim != 2:
+    raise FormatError(f"{path}: expected a 1-channel 8-bit mask, this file decodes to "
+                      f"{mask.dtype} with shape {mask.shape}")
   return mask
+
+
+def _calib_number(path, key, text, kind=float, minimum=None):
+  """`text` as a finite number of `kind`, above `minimum` when given, or a FormatError."""
+  try:
+    value = kind(text)
+  except ValueError:
+    value = None
+  if value is None or not math.isfinite(value) or (minimum is not None and value <= minimum):
+    expected = "a finite number" if minimum is None else f"a finite number above {minimum}"
+    raise FormatError(f"{path}: {key}={text!r}; expected {expected}")
+  return value
 
 
 def read_calib(path):
@@ -293,33 +253,40 @@ def read_calib(path):
       `baseline=193.001` (mm), `ndisp=280`.
 
   Returns:
-    dict with "focal_length" (px, from cam0), "baseline" (mm), "doffs" (px) as floats,
-    "ndisp" as int (0 when absent), and every raw entry under its own key as a string.
+    dict with "focal_length" (px, from cam0; > 0), "baseline" (mm; > 0), "doffs" (px) as
+    floats, "ndisp" as int (>= 0; 0 when absent), and every raw entry under its own key as a
+    string.
   """
   path = os.fspath(path)
-  _check_exists(path)
+  try:
+    text = _read_bytes(path).decode("utf-8")
+  except UnicodeDecodeError as e:
+    raise FormatError(f"{path}: not a text file (byte {e.start} is not UTF-8); expected "
+                      f"key=value lines") from None
   raw = {}
-  with open(path) as f:
-    for line_number, line in enumerate(f, 1):
-      line = line.strip()
-      if not line:
-        continue
-      if "=" not in line:
-        raise FormatError(f"{path}:{line_number}: expected key=value, got {line!r}")
-      key, value = line.split("=", 1)
-      raw[key.strip()] = value.strip()
+  for line_number, line in enumerate(text.split("\n"), 1):
+    line = line.strip()
+    if not line:
+      continue
+    if "=" not in line:
+      raise FormatError(f"{path}:{line_number}: expected key=value, got {line!r}")
+    key, value = (part.strip() for part in line.split("=", 1))
+    if key in raw:
+      raise FormatError(f"{path}:{line_number}: {key} appears twice; expected one value per key")
+    raw[key] = value
   missing = [k for k in ("cam0", "baseline") if k not in raw]
   if missing:
     raise FormatError(f"{path}: missing calibration entries {missing}")
-  try:
-    cam0 = [float(v) for v in raw["cam0"].strip("[]").replace(";", " ").split()]
-    calib = {
-        "focal_length": cam0[0],
-        "baseline": float(raw["baseline"]),
-        "doffs": float(raw.get("doffs", 0.0)),
-        "ndisp": int(raw.get("ndisp", 0)),
-    }
-  except (ValueError, IndexError):
-    raise FormatError(
-        f"{path}: cannot parse cam0={raw['cam0']!r} / baseline / doffs / ndisp") from None
+  cam0 = raw["cam0"].strip("[]").replace(";", " ").split()
+  if len(cam0) != 9 or not raw["cam0"].startswith("["):
+    raise FormatError(f"{path}: cam0={raw['cam0']!r}; expected a 3x3 matrix "
+                      f"[f 0 cx; 0 f cy; 0 0 1]")
+  for value in cam0[1:]:
+    _calib_number(path, "cam0 entry", value)
+  calib = {
+      "focal_length": _calib_number(path, "cam0 focal length", cam0[0], minimum=0),
+      "baseline": _calib_number(path, "baseline", raw["baseline"], minimum=0),
+      "doffs": _calib_number(path, "doffs", raw.get("doffs", "0")),
+      "ndisp": _calib_number(path, "ndisp", raw.get("ndisp", "0"), int, minimum=-1),
+  }
   return {**raw, **calib}

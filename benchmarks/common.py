@@ -21,8 +21,8 @@ import numpy as np
 from srh_jax import host_memory
 from srh_jax.models import aggregation
 from srh_jax.models import cost
-from srh_jax.models import layers
 from srh_jax.models import srhnet
+from srh_jax.ops import conv
 
 # Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.
 LOSS_WEIGHTS = {"srh": (0.4, 1.2), "stacked_gru": (1.0,), "cnn3d": (0.5, 0.7, 1.0)}
@@ -196,10 +196,10 @@ def pass_flops(model, mode, batch, height, width, variables, compiled=None):
 
 
 def with_conv_backend(fn, backend):
-  """`fn` traced under `layers.conv_backend(backend)` (for functions that do not go through
+  """`fn` traced under `conv.conv_backend(backend)` (for functions that do not go through
   `SRHNet.__call__`, which sets it)."""
   def wrapped(*args):
-    with layers.conv_backend(backend):
+    with conv.conv_backend(backend):
       return fn(*args)
   return wrapped
 

@@ -3,7 +3,7 @@
 For each 3x3 convolution shape of one SRH step at 256x512 (1/4 scale 64x128, 1/8 and 1/16):
 the time of the forward, and of the forward with its two gradients ("grads": input and
 kernel, from `jax.vjp`), on each
-backend (`srh_jax.models.layers.conv_backend`), for float32 and bfloat16. Each figure is the
+backend (`srh_jax.ops.conv.conv_backend`), for float32 and bfloat16. Each figure is the
 fastest of --repeats runs of a 20-step scan whose steps depend on each other (so that XLA
 cannot hoist the convolution), divided by 20.
 
@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import common
-from srh_jax.models import layers
+from srh_jax.ops import conv
 
 # (h, w, Cin, Cout, stride) of the SRH step's convolutions at 256x512.
 SHAPES = [(64, 128, 32, 64, 1), (64, 128, 32, 32, 1), (64, 128, 64, 32, 1), (64, 128, 32, 48, 2),
@@ -31,12 +31,12 @@ STEPS = 20
 def seconds(backend, kind, x, kernel, stride, repeats):
   """Per-step seconds of `kind` ("forward" or "gradients") in a dependent scan."""
   def body(carry, _):
-    with layers.conv_backend(backend):
+    with conv.conv_backend(backend):
       xs = x + carry.astype(x.dtype)
       if kind == "forward":
-        y = layers.conv(xs, kernel, stride)
+        y = conv.conv(xs, kernel, stride)
         return y[0, 0, 0, 0].astype(jnp.float32) * 1e-9, None
-      y, vjp = jax.vjp(lambda a, k: layers.conv(a, k, stride), xs, kernel)
+      y, vjp = jax.vjp(lambda a, k: conv.conv(a, k, stride), xs, kernel)
       dx, dk = vjp(y * 1e-3)  # a cotangent XLA cannot fold (a constant one it simplifies)
       return (dx[0, 0, 0, 0] + dk[0, 0, 0, 0]).astype(jnp.float32) * 1e-9, None
 

@@ -225,7 +225,7 @@ def main():
   parser.add_argument("--remat_features", action="store_true",
                       help="training also rematerialises the feature extractor's blocks")
   parser.add_argument("--conv_backend", default="xla", choices=("xla", "onednn"),
-                      help="where the 2-D convolutions run (srh_jax.models.layers.conv_backend)")
+                      help="where the 2-D convolutions run (srh_jax.ops.conv.conv_backend)")
   parser.add_argument("--dtype", default="float32", choices=sorted(common.DTYPES))
   parser.add_argument("--batch", type=int, default=1)
   parser.add_argument("--xla_flags", default=os.environ.get("XLA_FLAGS", ""))

@@ -94,7 +94,7 @@ def main():
   parser.add_argument("--regression", default="volume")
   parser.add_argument("--remat", default="step", help="training rematerialisation")
   parser.add_argument("--conv_backend", default="auto", choices=("auto", "xla", "onednn"),
-                      help="where the 2-D convolutions run (srh_jax.models.layers.conv_backend)")
+                      help="where the 2-D convolutions run (srh_jax.ops.conv.conv_backend)")
   parser.add_argument("--batch", type=int, default=1)
   parser.add_argument("--train_sizes", default="256x512",
                       help="sizes of the training-step timings (a subset keeps runs short)")
@@ -111,9 +111,9 @@ def main():
   import jax
   import numpy as np
   from benchmarks import common
-  from srh_jax.models import layers
+  from srh_jax.ops import conv
 
-  backend = layers.resolve_conv_backend(args.conv_backend)
+  backend = conv.resolve_conv_backend(args.conv_backend)
   sizes = [common.parse_size(s) for s in args.sizes.split(",")]
   train_sizes = [common.parse_size(s) for s in args.train_sizes.split(",")]
   rows, stages, rates = [], [], {}

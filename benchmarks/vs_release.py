@@ -181,7 +181,7 @@ def main():
   parser.add_argument("--max_disp", type=int, default=192)
   parser.add_argument("--threads", type=int, default=2)
   parser.add_argument("--conv_backend", default="onednn", choices=("xla", "onednn"),
-                      help="where our 2-D convolutions run (srh_jax.models.layers.conv_backend)")
+                      help="where our 2-D convolutions run (srh_jax.ops.conv.conv_backend)")
   parser.add_argument("--remat_features", action=argparse.BooleanOptionalAction, default=True,
                       help="our training step also rematerialises the features (the training "
                       "config's default)")

@@ -8,7 +8,7 @@ import pytest
 from srh_jax.models import convgru
 from srh_jax.models import cost
 from srh_jax.models import features
-from srh_jax.models import layers
+from srh_jax.ops import conv
 
 
 def _conv3x3_same(x, w, b):
@@ -39,7 +39,7 @@ def test_conv_gradients_match_numpy_definition(k, stride, padding, dilation, siz
   rng = np.random.default_rng(k + stride + size)
   x = rng.normal(size=(2, size, size + 1, 3))
   w = rng.normal(size=(k, k, 3, 4))
-  y, vjp = jax.vjp(lambda a, b: layers.conv(a, b, stride, padding, dilation),
+  y, vjp = jax.vjp(lambda a, b: conv.conv(a, b, stride, padding, dilation),
                    jnp.asarray(x, jnp.float32), jnp.asarray(w, jnp.float32))
   g = rng.normal(size=y.shape)
   dx, dw = vjp(jnp.asarray(g, jnp.float32))
@@ -72,7 +72,7 @@ def test_conv_transpose_matches_scatter_add_definition():
         for kx in range(4):
           out[2 * y + ky, 2 * xx + kx] += x[y, xx] @ w_torch[:, :, ky, kx]
   expected = out[1:-1, 1:-1]
-  got = layers.conv_transpose(jnp.asarray(x[None], jnp.float32),
+  got = conv.conv_transpose(jnp.asarray(x[None], jnp.float32),
                               jnp.asarray(w_torch.transpose(2, 3, 0, 1), jnp.float32), 2, 1)
   assert got.shape == (1, 10, 12, 4)
   np.testing.assert_allclose(np.asarray(got[0]), expected, rtol=1e-5, atol=1e-5)
@@ -89,7 +89,7 @@ def test_conv_transpose_3d_output_padding_shape_and_values():
       o = tuple(2 * i + kk for i, kk in zip(idx, k))
       full[o] += x[idx] @ w[:, :, k[0], k[1], k[2]]
   expected = full[1:7, 1:5, 1:5]
-  got = layers.conv_transpose(jnp.asarray(x[None], jnp.float32),
+  got = conv.conv_transpose(jnp.asarray(x[None], jnp.float32),
                               jnp.asarray(w.transpose(2, 3, 4, 0, 1), jnp.float32), 2, 1, 1)
   assert got.shape == (1, 6, 4, 4, 1)
   np.testing.assert_allclose(np.asarray(got[0]), expected, rtol=1e-5, atol=1e-5)
@@ -178,7 +178,7 @@ def test_convgru_on_input_convolutions_equals_convgru_on_input():
   cell = convgru.ConvGRU(ch)
   params = cell.init(jax.random.key(1), x, h)["params"]
   kernel = jnp.concatenate([params["ConvGates"]["kernel"], params["Conv_ct"]["kernel"]], -1)
-  y = layers.conv(x, kernel[:, :, :cx])
+  y = conv.conv(x, kernel[:, :, :cx])
   given = convgru.InputConv(cx, y[..., :2 * ch], y[..., 2 * ch:])
   assert jnp.array_equal(convgru.InputConv.kernel(params, cx), kernel[:, :, :cx])
   assert all(jnp.array_equal(a, b) for a, b in zip(convgru.InputConv.split(cx, y), given))

@@ -14,8 +14,8 @@ import pytest
 from srh_jax.kernels import onednn
 from srh_jax.models import aggregation
 from srh_jax.models import cost
-from srh_jax.models import layers
 from srh_jax.models import srhnet
+from srh_jax.ops import conv
 
 _REASON = onednn.unavailable_reason()
 if _REASON and os.environ.get("SRH_REQUIRE_ONEDNN"):
@@ -41,8 +41,8 @@ def test_conv_and_gradients_match_lax(k, stride, padding, dilation, h, w):
   want, want_vjp = jax.vjp(lambda a, b: _lax_conv(a, b, stride, padding, dilation), x, kernel)
 
   def ours(a, b):
-    with layers.conv_backend("onednn"):
-      return layers.conv(a, b, stride, padding, dilation)
+    with conv.conv_backend("onednn"):
+      return conv.conv(a, b, stride, padding, dilation)
 
   got, got_vjp = jax.vjp(ours, x, kernel)
   g = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
@@ -70,8 +70,8 @@ def test_kernels_that_change_between_calls_are_reordered_again():
     return jax.lax.scan(body, kernel, None, length=4)[1]
 
   def ours(a, k):
-    with layers.conv_backend("onednn"):
-      return layers.conv(a, k)
+    with conv.conv_backend("onednn"):
+      return conv.conv(a, k)
 
   got = jax.jit(lambda: sweep(ours))()
   want = jax.jit(lambda: sweep(lambda a, k: _lax_conv(a, k, 1, 1, 1)))()
@@ -92,8 +92,8 @@ def test_conv_add_and_gradients_match_lax(backend):
   want, want_vjp = jax.vjp(lambda a, b, c: _lax_conv(a, b, 2, 1, 1) + c, x, kernel, z)
 
   def ours(a, b, c):
-    with layers.conv_backend(backend):
-      y = layers.conv(a, b, 2, 1, 1, add=c)
+    with conv.conv_backend(backend):
+      y = conv.conv(a, b, 2, 1, 1, add=c)
       return y, c, c * y[0, 0, 0, 0]  # z itself, and z read after the convolution
 
   (got, same, scaled), got_vjp = jax.vjp(ours, x, kernel, z)
@@ -120,11 +120,11 @@ def test_conv_transpose_and_gradients_match_xla(k, stride, padding, output_paddi
   rng = np.random.default_rng(k * 10 + h)
   x = jnp.asarray(rng.normal(size=(2, h, w, 5)), jnp.float32)
   kernel = jnp.asarray(rng.normal(size=(k, k, 5, 3)), jnp.float32)
-  transpose = lambda a, b: layers.conv_transpose(a, b, stride, padding, output_padding)
+  transpose = lambda a, b: conv.conv_transpose(a, b, stride, padding, output_padding)
   want, want_vjp = jax.vjp(transpose, x, kernel)
 
   def ours(a, b):
-    with layers.conv_backend("onednn"):
+    with conv.conv_backend("onednn"):
       return transpose(a, b)
 
   got, got_vjp = jax.vjp(ours, x, kernel)
@@ -150,8 +150,8 @@ def test_bfloat16_conv_and_gradients_match_float32_of_the_same_values():
   g = jnp.asarray(rng.normal(size=(1, 16, 24, 16)), jnp.bfloat16)
 
   def ours(a, b):
-    with layers.conv_backend("onednn"):
-      y, vjp = jax.vjp(layers.conv, a, b)
+    with conv.conv_backend("onednn"):
+      y, vjp = jax.vjp(conv.conv, a, b)
       return (y,) + vjp(g)
 
   assert "srh_onednn_conv_bwd_weights" in jax.jit(ours).lower(x, kernel).as_text()
@@ -179,7 +179,7 @@ def test_rematerialised_sweep_gradients_match_xla():
   weights = jnp.asarray(rng.normal(size=(steps, 2, 1, 8, 12)), jnp.float32)
 
   def loss(p, fl, fr, backend):
-    with layers.conv_backend(backend):
+    with conv.conv_backend(backend):
       padded = cost.pad_right_features(fr, steps)
 
       def body(state, i):
@@ -214,21 +214,21 @@ def test_srhnet_disparity_is_the_same_on_both_backends():
 
 def test_backend_choice_and_errors(monkeypatch, caplog):
   with pytest.raises(ValueError, match="one of"):
-    layers.resolve_conv_backend("mkl")
+    conv.resolve_conv_backend("mkl")
   with pytest.raises(ValueError, match="conv_backend must be one of"):
     srhnet.SRHNet(conv_backend="mkl").init(jax.random.key(0), jnp.zeros((1, 256, 256, 3)),
                                            jnp.zeros((1, 256, 256, 3)))
-  assert layers.resolve_conv_backend("xla") == "xla"
-  layers._warn_fallback.cache_clear()
+  assert conv.resolve_conv_backend("xla") == "xla"
+  conv._warn_fallback.cache_clear()
   monkeypatch.setattr(onednn, "unavailable_reason", lambda: "no libdnnl here")
-  assert layers.resolve_conv_backend("auto") == "xla"
+  assert conv.resolve_conv_backend("auto") == "xla"
   assert "XLA's (slower) convolutions run: no libdnnl here" in caplog.text
   with pytest.raises(ValueError, match="unusable here: no libdnnl here"):
-    layers.resolve_conv_backend("onednn")
+    conv.resolve_conv_backend("onednn")
   monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-  assert layers.resolve_conv_backend("auto") == "xla"
+  assert conv.resolve_conv_backend("auto") == "xla"
   with pytest.raises(ValueError, match="one CPU device only"):
-    layers.resolve_conv_backend("onednn")
+    conv.resolve_conv_backend("onednn")
   # 3-D convolutions (the cnn3d baseline) stay on XLA under the oneDNN backend.
   assert not onednn.supports(jnp.zeros((1, 4, 4, 4, 2)), jnp.zeros((3, 3, 3, 2, 2)))
   assert not onednn.supports(jnp.zeros((1, 4, 4, 2)), jnp.zeros((3, 3, 2, 2), jnp.bfloat16))
@@ -239,3 +239,14 @@ def test_build_without_a_compiler_names_it(tmp_path, monkeypatch):
   with pytest.raises(OSError, match="no C\\+\\+ compiler .*no-such-compiler"):
     onednn._build(tmp_path / "lib.so")
   assert not (tmp_path / "lib.so").exists()
+
+
+def test_build_command_prints_the_path_or_the_reason(monkeypatch, capsys):
+  monkeypatch.setattr(onednn, "unavailable_reason", lambda: "no libdnnl here")
+  assert onednn.main(["--build"]) == 1
+  assert "unavailable: no libdnnl here" in capsys.readouterr().err
+  monkeypatch.setattr(onednn, "unavailable_reason", lambda: None)
+  monkeypatch.setenv("SRH_JAX_CACHE", "/cache/dir")
+  assert onednn.main(["--build"]) == 0
+  printed = capsys.readouterr().out.strip()
+  assert printed.startswith("/cache/dir/srh_onednn_conv_") and printed.endswith(".so")

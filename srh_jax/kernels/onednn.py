@@ -6,21 +6,26 @@ PyTorch uses) ran the float32 forwards 1.45x and forward plus gradients 2.0x as 
 runs bfloat16 ones on the AMX units, which XLA:CPU does not reach
 (benchmarks/results/conv_backends.md, docs/benchmarks.md). `onednn_conv.cc` wraps
 oneDNN's forward (also with an addend, its sum post-op), backward-data and backward-weights
-convolutions as FFI handlers; `srh_jax.models.layers.conv` calls them when the convolution
-backend is "onednn", and `layers.conv_transpose` runs transposed convolutions as backward data.
+convolutions as FFI handlers; `srh_jax.ops.conv.conv` calls them when the convolution
+backend is "onednn", and `conv.conv_transpose` runs transposed convolutions as backward data.
 
 Building needs a C++17 compiler (`$CXX`, default `c++`) and oneDNN's headers and library:
 Debian/Ubuntu `apt-get install libdnnl-dev`, or `ONEDNN_ROOT` set to a prefix holding
 include/ and lib/. The library is compiled once per source, jaxlib and compiler command into
-`$SRH_JAX_CACHE` (default ~/.cache/srh_jax) and loaded from there afterwards.
+`$SRH_JAX_CACHE` (default ~/.cache/srh_jax) and loaded from there afterwards. Build it ahead
+of use (CI and installs do; otherwise the first "auto" or "onednn" convolution traced builds it):
+
+  python -m srh_jax.kernels.onednn --build    # prints the library's path, or why it failed
 """
 
+import argparse
 import ctypes
 import functools
 import hashlib
 import os
 import pathlib
 import subprocess
+import sys
 import tempfile
 
 import jax
@@ -63,14 +68,19 @@ def _build(path):
     os.replace(out, path)
 
 
+def library_path():
+  """Where the library of this source, jaxlib and compiler command is (or will be) built."""
+  key = hashlib.sha256(_SOURCE.read_bytes())
+  key.update(" ".join([jaxlib.__version__] + _command("")).encode())
+  cache = pathlib.Path(os.environ.get("SRH_JAX_CACHE", pathlib.Path.home() / ".cache/srh_jax"))
+  return cache / f"srh_onednn_conv_{key.hexdigest()[:16]}.so"
+
+
 @functools.cache
 def _library():
   """Builds (once per source, jaxlib and compiler command) and loads the library, registers
   its FFI targets. Raises OSError when it cannot be built or loaded."""
-  key = hashlib.sha256(_SOURCE.read_bytes())
-  key.update(" ".join([jaxlib.__version__] + _command("")).encode())
-  cache = pathlib.Path(os.environ.get("SRH_JAX_CACHE", pathlib.Path.home() / ".cache/srh_jax"))
-  path = cache / f"srh_onednn_conv_{key.hexdigest()[:16]}.so"
+  path = library_path()
   if not path.exists():
     _build(path)
   try:
@@ -144,3 +154,23 @@ def conv_backward_weights(x, grad, kernel_shape, stride, padding, dilation):
   """The gradient of `conv` with respect to the kernel: -> kernel_shape."""
   return _call("srh_onednn_conv_bwd_weights", tuple(kernel_shape), x.dtype, (x, grad), stride,
                padding, dilation)
+
+
+def main(argv=None):
+  """`--build`: builds and loads the library, prints its path; exit status 1 and the reason
+  when it cannot be built."""
+  parser = argparse.ArgumentParser(prog="python -m srh_jax.kernels.onednn",
+                                   description="Builds the oneDNN convolution library.")
+  parser.add_argument("--build", action="store_true", required=True,
+                      help="build (if not cached) and load the library, print its path")
+  parser.parse_args(argv)
+  reason = unavailable_reason()
+  if reason is not None:
+    print(f"oneDNN convolutions unavailable: {reason}", file=sys.stderr)
+    return 1
+  print(library_path())
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from srh_jax.models import layers
+from srh_jax.ops import conv
 
 
 def pad_right_features(f_right, num_steps):
@@ -92,7 +92,7 @@ def conv_parts(f_left, f_right_padded, kernel):
   left_before = shift_left(taps[..., 2, :])
   left_at = taps[..., 1, :] + left_before
   left = left_at + jnp.pad(taps[:, :, :-1, 0], ((0, 0), (0, 0), (1, 0), (0, 0)))
-  right = layers.conv(f_right_padded, right_kernel, 1, 1, 1)
+  right = conv.conv(f_right_padded, right_kernel, 1, 1, 1)
   right_last_tap = _conv3x1(f_right_padded[:, :, pad:], right_kernel[:, 2:])
   right_last_tap = jnp.pad(right_last_tap, ((0, 0), (0, 0), (0, 1), (0, 0)))
   return ConvParts(left, left_at, left_before, right, right_last_tap)
@@ -100,7 +100,7 @@ def conv_parts(f_left, f_right_padded, kernel):
 
 def _conv3x1(x, kernel):
   """(B, h, w, Cin) by a (3, 1, Cin, Cout) kernel, padded by 1 row: (B, h, w, Cout)."""
-  return layers.conv(x, kernel, 1, 1, 1)[:, :, 1:-1]
+  return conv.conv(x, kernel, 1, 1, 1)[:, :, 1:-1]
 
 
 def _columns_as_outputs(kernel):
@@ -112,7 +112,7 @@ def _columns_as_outputs(kernel):
 def conv_at(parts, i):
   """The 3x3 (padding 1) convolution of cost map i, (B, h, w, Cout), from `conv_parts`.
 
-  Equals `layers.conv(cost_map(f_left, f_right_padded, i), kernel)` up to float rounding.
+  Equals `conv.conv(cost_map(f_left, f_right_padded, i), kernel)` up to float rounding.
   """
   w = parts.left.shape[2]
   pad = parts.right.shape[2] - w

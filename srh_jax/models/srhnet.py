@@ -17,8 +17,8 @@ import jax.numpy as jnp
 
 from srh_jax.models import aggregation
 from srh_jax.models import features
-from srh_jax.models import layers
 from srh_jax.models import regression
+from srh_jax.ops import conv
 
 AGGREGATIONS = ("srh", "stacked_gru", "cnn3d")
 
@@ -52,7 +52,7 @@ class SRHNet(nn.Module):
   regression: "volume" (the release) or "streaming" (same result, O(H * W) memory).
   dtype: compute dtype of the features and the aggregation; regression runs in float32.
   conv_backend: "auto", "xla" or "onednn": where the 2-D convolutions and their gradients
-    run (`layers.conv_backend`); "auto" takes oneDNN on a single CPU device where its
+    run (`srh_jax.ops.conv.conv_backend`); "auto" takes oneDNN on a single CPU device where its
     library builds (`srh_jax.kernels.onednn`), XLA elsewhere. The same function either way.
   """
   max_disp: int = 192
@@ -67,7 +67,7 @@ class SRHNet(nn.Module):
     for field, value, allowed in (("aggregation", self.aggregation, AGGREGATIONS),
                                   ("remat", self.remat, aggregation.REMAT_MODES),
                                   ("regression", self.regression, regression.MODES),
-                                  ("conv_backend", self.conv_backend, layers.CONV_BACKENDS)):
+                                  ("conv_backend", self.conv_backend, conv.CONV_BACKENDS)):
       if value not in allowed:
         raise ValueError(f"SRHNet.{field} must be one of {allowed}, got {value!r}")
     self.feature = features.FeatureExtractor(dtype=self.dtype, remat=self.remat_features)
@@ -83,7 +83,7 @@ class SRHNet(nn.Module):
       (B, H, W) float32 disparity from the last head; with train=True a tuple of them,
       one per head: (d1, d2) for "srh", (d,) for "stacked_gru", (d1, d2, d3) for "cnn3d".
     """
-    with layers.conv_backend(self.conv_backend):
+    with conv.conv_backend(self.conv_backend):
       return self._disparities(left, right, train)
 
   def _disparities(self, left, right, train):

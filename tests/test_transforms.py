@@ -1,5 +1,9 @@
 """Tests for srh_jax.data.transforms: standardisation and the training augmentations."""
 
+import math
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -34,6 +38,63 @@ def test_standardize_zero_mean_unit_std_per_channel():
   assert out.dtype == np.float32
   np.testing.assert_allclose(out.mean(axis=(1, 2)), 0, atol=1e-5)
   np.testing.assert_allclose(out.std(axis=(1, 2)), 1, atol=1e-4)
+
+
+def _standardized_exactly(image):
+  """Per-image, per-channel standardisation with correctly rounded sums (math.fsum), float64."""
+  values = np.asarray(image, np.float64)
+  flat = values.reshape((-1,) + values.shape[-3:])
+  out = np.empty_like(flat)
+  for b in range(flat.shape[0]):
+    for c in range(flat.shape[-1]):
+      channel = flat[b, ..., c]
+      mean = math.fsum(channel.ravel()) / channel.size
+      std = math.sqrt(math.fsum(((channel - mean)**2).ravel()) / channel.size)
+      out[b, ..., c] = (channel - mean) / std
+  return out.reshape(values.shape)
+
+
+def _hard_images():
+  rng = np.random.default_rng(0)
+  return {
+      # Large and odd-sized: a float32 sum over (H, W) drifts (the release's 500x741 case).
+      "uint8_500x741": rng.integers(0, 256, (500, 741, 3), dtype=np.uint8),
+      # Large mean, tiny std (about 0.14): a float32 mean is off by a visible part of the std.
+      "uint8_near_constant": np.where(rng.random((2, 250, 301, 3)) < 0.02, 201,
+                                      200).astype(np.uint8),
+      "float32_200_std_0.01": (200 + 0.01 * rng.standard_normal((300, 257, 3))).astype(np.float32),
+  }
+
+
+@pytest.mark.parametrize("xp", ["numpy", "jax.numpy"])
+@pytest.mark.parametrize("name", list(_hard_images()))
+def test_standardize_matches_float64(name, xp):
+  image = _hard_images()[name]
+  if xp == "numpy":
+    out = transforms.standardize(image)
+  else:
+    out = jax.jit(lambda x: transforms.standardize(x, jnp))(image)
+  assert out.dtype == np.float32
+  # The release's float64 statistics to ~1e-6 relative (absolute below 1): float32 output
+  # rounding is 6e-8, and float32 statistics are off by 1e-5 .. 1e-1 on these images.
+  np.testing.assert_allclose(np.asarray(out), _standardized_exactly(image), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("xp", [np, jnp])
+def test_standardize_constant_channel_gives_zeros(xp):
+  image = np.random.default_rng(1).integers(0, 256, (16, 20, 3), dtype=np.uint8)
+  image[..., 1] = 77
+  out = np.asarray(transforms.standardize(image, xp))
+  np.testing.assert_array_equal(out[..., 1], 0)
+  np.testing.assert_allclose(out[..., 0].std(), 1, rtol=1e-5)
+
+
+def test_compensated_sum_recovers_what_float32_rounds_away():
+  # Each 1 added to +-1e8 is below float32 rounding (ulp 8) there; the exact sum is 2000.
+  x = np.tile(np.array([1e8, 1, -1e8, 1], np.float32), 1000).reshape(2, -1, 1)
+  total = jax.jit(lambda a: transforms._compensated_sum(a, (0, 1)))(x)  # pylint: disable=protected-access
+  assert total.shape == (1, 1, 1)
+  assert float(total[0, 0, 0]) == 2000
 
 
 def test_random_crop_same_window_everywhere():

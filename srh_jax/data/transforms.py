@@ -1,12 +1,24 @@
 """Image transforms shared by training, evaluation and inference."""
 
 import cv2
+import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
+
+# Floor on the std, so that a constant channel standardises to zeros rather than NaN.
+_MIN_STD = 1e-6
 
 
 def standardize(image, xp=np):
   """Standardises each image per channel with its own mean and std, as the release does.
+
+  The release computes both statistics in float64 with numpy over the raw values (a
+  float32 sum over a 500x741 image moves the disparity by up to 0.1 px). With numpy this
+  does the same. jax.numpy has no float64 by default, so there the statistics come from
+  two passes over centred values whose sums carry a float32 error term (`_compensated_sum`).
+  Both agree with float64 to a few 1e-7 (relative; absolute below 1), large means and
+  tiny stds included.
 
   Args:
     image: (..., H, W, C) array of any real dtype (uint8 images included).
@@ -15,10 +27,47 @@ def standardize(image, xp=np):
   Returns:
     float32 array of the same shape, zero mean and unit std over (H, W) per channel.
   """
+  axes = (-3, -2)
+  if xp is np:
+    image = np.asarray(image, np.float64)
+    centred = image - image.mean(axis=axes, keepdims=True)
+    std = np.sqrt(np.mean(centred * centred, axis=axes, keepdims=True))
+    return (centred / np.maximum(std, _MIN_STD)).astype(np.float32)
   image = xp.asarray(image, xp.float32)
-  mean = image.mean(axis=(-3, -2), keepdims=True)
-  std = image.std(axis=(-3, -2), keepdims=True)
-  return (image - mean) / xp.maximum(std, 1e-6)
+  axes = tuple(a % image.ndim for a in axes)
+  count = image.shape[axes[0]] * image.shape[axes[1]]
+  # The float32 mean is off by ~1e-5 relative; the centred sum measures that offset
+  # with errors relative to the spread, not to the mean.
+  centred = image - image.mean(axis=axes, keepdims=True)
+  centred = centred - _compensated_sum(centred, axes) / count
+  std = xp.sqrt(_compensated_sum(centred * centred, axes) / count)
+  return centred / xp.maximum(std, _MIN_STD)
+
+
+def _compensated_sum(x, axes):
+  """Sum over axes with a (sum, rounding error) float32 pair per partial sum.
+
+  Each addition keeps its exact rounding error (Knuth's TwoSum), so the result is good to
+  about float32 rounding whatever order XLA adds in; a plain float32 sum of N terms is
+  off by up to sqrt(N) times that.
+
+  Args:
+    x: float32 jax array.
+    axes: tuple of non-negative axes to sum over.
+
+  Returns:
+    float32 array, the sum with the summed axes kept as size 1.
+  """
+  def add(a, b):
+    s = a[0] + b[0]
+    b_virtual = s - a[0]
+    error = (a[0] - (s - b_virtual)) + (b[0] - b_virtual) + a[1] + b[1]
+    total = s + error
+    return total, error - (total - s)
+
+  zero = jnp.zeros((), x.dtype)
+  total, error = jax.lax.reduce((x, jnp.zeros_like(x)), (zero, zero), add, axes)
+  return jnp.expand_dims(total + error, axes)
 
 
 # Training augmentations. Each takes an explicit np.random.Generator, so a pipeline that seeds one

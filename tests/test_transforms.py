@@ -92,7 +92,8 @@ def test_standardize_constant_channel_gives_zeros(xp):
 def test_compensated_sum_recovers_what_float32_rounds_away():
   # Each 1 added to +-1e8 is below float32 rounding (ulp 8) there; the exact sum is 2000.
   x = np.tile(np.array([1e8, 1, -1e8, 1], np.float32), 1000).reshape(2, -1, 1)
-  total = jax.jit(lambda a: transforms._compensated_sum(a, (0, 1)))(x)  # pylint: disable=protected-access
+  compensated_sum = transforms._compensated_sum  # pylint: disable=protected-access
+  total = jax.jit(lambda a: compensated_sum(a, (0, 1)))(x)
   assert total.shape == (1, 1, 1)
   assert float(total[0, 0, 0]) == 2000
 

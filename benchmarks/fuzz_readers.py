@@ -1,0 +1,297 @@
+"""Mutation fuzzing of the data readers (`srh_jax.data.io`).
+
+Small valid files of every format the readers take (PFM in both byte orders and channel counts,
+KITTI 16-bit PNG, colour PNG and JPEG images, a mask PNG, calib.txt, .npy) are mutated: cut short,
+padded, bit-flipped where the format can notice (PNG is checksummed throughout; PFM and .npy
+headers are checked against the file's length), written with CRLF line ends, and given hostile
+header edits (forged sizes, NaN scales, colour where grey is due, complex dtypes ...). Each
+mutated file must read to the same result as its original or raise `io.FormatError` naming the
+file; a file that no longer holds the original (a forged header) must raise.
+
+Edits a reader cannot detect are left out: bit flips in PFM, .npy or JPEG pixel data and in
+calib.txt values, the byte-order character of an .npy header, and cuts of calib.txt, each of
+which makes another valid file.
+
+Prints the counts: same result / clean named errors / other exceptions / silently wrong results.
+
+Run:
+  .venv/bin/python -m benchmarks.fuzz_readers --cases=1343 --seed=0
+"""
+
+import dataclasses
+import os
+import re
+import tempfile
+import zlib
+
+from absl import app
+from absl import flags
+import cv2
+import numpy as np
+
+from srh_jax.data import io
+
+_CASES = flags.DEFINE_integer("cases", 1343, "Number of mutated files.")
+_SEED = flags.DEFINE_integer("seed", 0, "Seed of the mutations.")
+
+OUTCOMES = ("same", "named_error", "other_exception", "silently_wrong")
+
+DISPARITY = np.array([[1.5, 2.0, np.inf, 0.25], [4.0, -5.25, 6.0, 7.5], [8.0, 9.0, 10.5, 11.0]],
+                     np.float32)
+_CALIB = ("cam0=[700 0 300; 0 700 200; 0 0 1]\ncam1=[700 0 310; 0 700 200; 0 0 1]\ndoffs=10\n"
+          "baseline=100.5\nwidth=600\nheight=400\nndisp=64\n")
+CALIB_FIELDS = ("focal_length", "baseline", "doffs", "ndisp")
+
+
+@dataclasses.dataclass(frozen=True)
+class Original:
+  """A valid file: its name, bytes and reader, and what a flip may touch.
+
+  flip_range: (start, stop) of the bytes where a bit flip must be noticed or ignored, or None.
+  keep: byte offsets excluded from flips (a flip there makes another valid file).
+  """
+  name: str
+  data: bytes
+  read: object
+  flip_range: tuple | None = None
+  keep: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+  """A mutated file; `expected` is the original's result, or None when it must raise."""
+  name: str
+  data: bytes
+  read: object
+  expected: object
+  mutation: str
+
+
+def _pfm(array, big_endian, sep=b"\n"):
+  magic = b"PF" if array.ndim == 3 else b"Pf"
+  header = sep.join([magic, b"%d %d" % (array.shape[1], array.shape[0]),
+                     b"1.0" if big_endian else b"-1.0"]) + sep
+  return header, np.flipud(array).astype(">f4" if big_endian else "<f4").tobytes()
+
+
+def _png(array):
+  return cv2.imencode(".png", array)[1].tobytes()
+
+
+def _npy(array):
+  header = np.lib.format.header_data_from_array_1_0(array)
+  with tempfile.TemporaryFile() as f:
+    np.lib.format.write_array_header_1_0(f, header)
+    f.seek(0)
+    head = f.read()
+  return head, array.tobytes()
+
+
+def _read_calib(path):
+  calib = io.read_calib(path)
+  return tuple(calib[k] for k in CALIB_FIELDS)
+
+
+def originals():
+  """The valid files the corpus mutates, with their readers."""
+  rng = np.random.default_rng(1234)
+  colour = rng.integers(0, 256, (12, 16, 3), np.uint8)
+  kitti = rng.integers(0, 65536, (5, 7), np.uint16)
+  files = []
+  for channels in (1, 3):
+    array = DISPARITY if channels == 1 else np.stack([DISPARITY, DISPARITY + 1, -DISPARITY], -1)
+    for big_endian in (False, True):
+      head, body = _pfm(array, big_endian)
+      files.append(Original(f"c{channels}_{'be' if big_endian else 'le'}.pfm", head + body,
+                            io.read_pfm, (0, len(head))))
+  for name, read, array in (("kitti.png", io.read_kitti_disparity, kitti),
+                            ("colour.png", io.read_image, colour),
+                            ("mask.png", io.read_mask, np.where(colour[..., 0] > 127, 255, 0)
+                             .astype(np.uint8))):
+    data = _png(array)
+    files.append(Original(name, data, read, (8, len(data))))
+  files.append(Original("colour.jpg", cv2.imencode(".jpg", colour)[1].tobytes(), io.read_image))
+  head, body = _npy(DISPARITY)
+  files.append(Original("disparity.npy", head + body, io.read_disparity, (0, len(head)),
+                        keep=(head.index(b"<f4"),)))
+  files.append(Original("calib.txt", _CALIB.encode(), _read_calib))
+  return files
+
+
+def _png_with_ihdr(width, height, depth, colour_type, body=b""):
+  def chunk(kind, payload):
+    return (len(payload).to_bytes(4, "big") + kind + payload +
+            zlib.crc32(kind + payload).to_bytes(4, "big"))
+  ihdr = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([depth, colour_type, 0, 0, 0])
+  return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) +
+          chunk(b"IEND", b""))
+
+
+def _forged(files):
+  """Hostile edits whose file no longer holds the original: each must raise."""
+  by_name = {f.name: f for f in files}
+  forged = []
+  for f in files:
+    if f.name.endswith(".pfm"):
+      head = f.data[:f.flip_range[1]]
+      body = f.data[len(head):]
+      scale = b"1.0" if "_be" in f.name else b"-1.0"
+      for bad in (b"nan", b"inf", b"-inf", b"1e400", b"-1e400", b"0", b"-0.0", b"+1.0", b"-2.0",
+                  b"0.5"):
+        forged.append((f, head.replace(scale, bad) + body, f"scale {bad.decode()}"))
+      forged += [(f, head + b"\n" + body, "extra blank line"),
+                 (f, head[:-1] + b"\r\n\n" + body, "CRLF plus blank line"),
+                 (f, head + body + b"\0" * 4, "extra float"),
+                 (f, head.replace(b"4 3", b"3 4") + body[:-4], "size edit, data cut"),
+                 (f, head.replace(b"4 3", b"100000 100000") + body, "huge size"),
+                 (f, head.replace(b"P", b"p", 1) + body, "magic case")]
+  colour16 = np.zeros((4, 5, 3), np.uint16)
+  colour16[...] = (1000, 2000, 3000)
+  kitti, mask, image = by_name["kitti.png"], by_name["mask.png"], by_name["colour.png"]
+  forged += [(kitti, _png(colour16), "16-bit colour PNG"),
+             (kitti, _png(np.zeros((4, 5), np.uint8)), "8-bit grey PNG"),
+             (kitti, _png(np.zeros((4, 5, 4), np.uint16)), "16-bit colour + alpha PNG"),
+             (kitti, by_name["colour.jpg"].data, "a JPEG"),
+             (mask, _png(np.full((4, 5, 3), (255, 0, 0), np.uint8)), "colour mask"),
+             (mask, _png(np.zeros((4, 5), np.uint16)), "16-bit mask"),
+             (image, _png(np.zeros((4, 5), np.uint16)), "16-bit image")]
+  for target in (kitti, mask, image):
+    forged.append((target, _png_with_ihdr(100000, 100000, 8, 0, zlib.compress(b"\0" * 64)),
+                   "IHDR claims 100000x100000"))
+    forged.append((target, _png_with_ihdr(0, 10, 8, 0), "IHDR claims width 0"))
+  npy = by_name["disparity.npy"]
+  for array, what in ((np.zeros((3, 4), np.complex64), "complex"),
+                      (np.zeros((3, 4), bool), "bool"), (np.zeros((3, 4, 1), np.float32), "3-D"),
+                      (np.zeros((3, 4), [("a", "<f4")]), "structured"),
+                      (np.zeros((3, 4), "<U1"), "unicode")):
+    forged.append((npy, b"".join(_npy(array)), f"{what} dtype"))
+  head, body = _npy(DISPARITY)
+  forged += [(npy, head.replace(b"(3, 4)", b"(100000, 100000)") + body, "huge shape"),
+             (npy, head.replace(b"(3, 4)", b"(4, 4)") + body, "shape beyond the data"),
+             (npy, head + body + b"\0" * 4, "extra element"),
+             (npy, head.replace(b"'<f4'", b"'|O' ") + body, "object dtype"),
+             (npy, head.replace(b"(3, 4)", b"(-3, -4)") + body, "negative shape")]
+  calib = by_name["calib.txt"]
+  for old, new in (("baseline=100.5", "baseline=nan"), ("baseline=100.5", "baseline=-100.5"),
+                   ("baseline=100.5", "baseline=0"), ("baseline=100.5", "baseline=inf"),
+                   ("[700 0 300", "[0 0 300"), ("[700 0 300", "[nan 0 300"),
+                   ("cam0=[700 0 300; 0 700 200; 0 0 1]", "cam0=[100]"),
+                   ("cam0=[700 0 300; 0 700 200; 0 0 1]", "cam0=700"),
+                   ("doffs=10", "doffs=nan"), ("ndisp=64", "ndisp=-1"), ("ndisp=64", "ndisp=6.4"),
+                   ("ndisp=64", "ndisp=64\nndisp=128"), ("baseline=100.5\n", ""),
+                   ("cam0=[700 0 300; 0 700 200; 0 0 1]\n", ""), ("doffs=10", "doffs=\xff")):
+    forged.append((calib, _CALIB.replace(old, new).encode("latin-1"), f"calib {new[:20]!r}"))
+  return forged
+
+
+def _random_mutation(f, rng):
+  """One mutation of `f` that must be noticed or leave the result as it was."""
+  kinds = ["truncate", "append"] if f.name != "calib.txt" else ["append", "crlf"]
+  if f.flip_range is not None:
+    kinds += ["flip"] * 2
+  if f.name.endswith(".pfm"):
+    kinds.append("crlf")
+  kind = kinds[rng.integers(len(kinds))]
+  data = f.data
+  if kind == "truncate":
+    cut = int(rng.integers(len(data)))
+    return data[:cut], f"truncated to {cut} of {len(data)} bytes"
+  if kind == "append":
+    extra = rng.integers(0, 256, int(rng.integers(1, 17)), np.uint8).tobytes()
+    return data + extra, f"{len(extra)} bytes appended"
+  if kind == "crlf":
+    end = f.flip_range[1] if f.flip_range else len(data)
+    return data[:end].replace(b"\n", b"\r\n") + data[end:], "CRLF line ends"
+  start, stop = f.flip_range
+  while True:
+    pos = int(rng.integers(start, stop))
+    if pos not in f.keep:
+      break
+  bit = int(rng.integers(8))
+  flipped = bytearray(data)
+  flipped[pos] ^= 1 << bit
+  return bytes(flipped), f"bit {bit} of byte {pos} flipped"
+
+
+def corpus(count, seed):
+  """`count` mutated files: every forged edit once, then seeded random mutations.
+
+  Args:
+    count: number of cases (at least the number of forged edits).
+    seed: seed of the random mutations.
+
+  Returns:
+    list of `Case`, `expected` read from the unmutated originals (in a temporary directory).
+  """
+  files = originals()
+  expected = {}
+  with tempfile.TemporaryDirectory() as tmp:
+    for f in files:
+      path = os.path.join(tmp, f.name)
+      with open(path, "wb") as out:
+        out.write(f.data)
+      expected[f.name] = f.read(path)
+  cases = [Case(f.name, data, f.read, None, what) for f, data, what in _forged(files)]
+  rng = np.random.default_rng(seed)
+  while len(cases) < count:
+    f = files[len(cases) % len(files)]
+    data, what = _random_mutation(f, rng)
+    cases.append(Case(f.name, data, f.read, expected[f.name], what))
+  return cases[:count]
+
+
+def _equal(a, b):
+  if isinstance(a, tuple):
+    return isinstance(b, tuple) and len(a) == len(b) and all(map(_equal, a, b))
+  if isinstance(a, np.ndarray):
+    return (isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and
+            np.array_equal(a, b, equal_nan=True))
+  return a == b
+
+
+def outcome(case, directory):
+  """Writes `case` under `directory`, reads it, and returns (one of OUTCOMES, detail)."""
+  path = os.path.join(directory, case.name)
+  with open(path, "wb") as f:
+    f.write(case.data)
+  try:
+    result = case.read(path)
+  except io.FormatError as e:
+    if path in str(e):
+      return "named_error", str(e)
+    return "other_exception", f"FormatError without the path: {e}"
+  except Exception as e:  # pylint: disable=broad-except  (counting them is the point)
+    return "other_exception", f"{type(e).__name__}: {e}"
+  if case.expected is not None and _equal(result, case.expected):
+    return "same", ""
+  return "silently_wrong", "read without an error" + (
+      "" if case.expected is None else " to a different result")
+
+
+def run(cases):
+  """Returns {outcome: count} and the cases that were neither the same nor a named error."""
+  counts = dict.fromkeys(OUTCOMES, 0)
+  failures = []
+  with tempfile.TemporaryDirectory() as tmp:
+    for case in cases:
+      result, detail = outcome(case, tmp)
+      counts[result] += 1
+      if result in ("other_exception", "silently_wrong"):
+        failures.append((case.name, case.mutation, result, re.sub(re.escape(tmp), "", detail)))
+  return counts, failures
+
+
+def main(argv):
+  del argv
+  # libpng's and libjpeg's own complaints about the mutated files would drown the counts.
+  cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+  cases = corpus(_CASES.value, _SEED.value)
+  counts, failures = run(cases)
+  print(f"{len(cases)} mutated files (seed {_SEED.value}) through the readers:")
+  print(" / ".join(f"{counts[k]} {k.replace('_', ' ')}" for k in OUTCOMES))
+  for failure in failures:
+    print("  ", *failure)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -8,6 +8,7 @@ import pytest
 
 from srh_jax.data import datasets
 from srh_jax.data import io
+from srh_jax.data import synthetic
 
 H, W = 8, 12
 
@@ -295,6 +296,37 @@ def test_synthetic_build_and_split_seeds():
   assert len(train) == 5 and len(val) == 2
   assert train[0]["left"].shape == (32, 48, 3)
   assert not np.array_equal(train[0]["left"], val[0]["left"])
+
+
+def test_synthetic_out_of_style_split():
+  config = _config("synthetic",
+                   "",
+                   synthetic_val_length=2,
+                   synthetic_height=32,
+                   synthetic_width=48,
+                   synthetic_max_disp=16)
+  val_ood = datasets.build(config, "val_ood")
+  assert len(val_ood) == 2
+  # The held-out style, at its own seed (synthetic_seed + 3).
+  expected = synthetic.generate(config.synthetic_seed + 3, 1, 32, 48, 16, style="out_of_style")
+  np.testing.assert_array_equal(val_ood[1]["left"], expected["left"])
+  np.testing.assert_array_equal(val_ood[1]["disparity"], expected["disparity"])
+  with pytest.raises(ValueError, match="split 'val_ood' exists for data.name = 'synthetic' only"):
+    datasets.build(_config("kitti2015", "/nowhere"), "val_ood")
+
+
+def test_synthetic_photometry_switch():
+  config = _config("synthetic",
+                   "",
+                   synthetic_val_length=1,
+                   synthetic_height=32,
+                   synthetic_width=48,
+                   synthetic_max_disp=16,
+                   synthetic_photometry=False)
+  sample = datasets.build(config, "val")[0]
+  expected = synthetic.generate(config.synthetic_seed + 1, 0, 32, 48, 16,
+                                photometry_effects=False)
+  np.testing.assert_array_equal(sample["right"], expected["right"])
 
 
 def test_config_errors(tmp_path):

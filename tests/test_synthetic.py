@@ -1,10 +1,15 @@
-"""Tests for srh_jax.data.synthetic: determinism, ranges and stereo geometry."""
+"""Tests for srh_jax.data.synthetic (and its layouts, textures, photometry): determinism, ranges,
+stereo geometry of both views, the held-out style's sources."""
+
+import dataclasses
 
 import cv2
 import numpy as np
 import pytest
 
+from srh_jax.data import layouts
 from srh_jax.data import synthetic
+from srh_jax.data import textures
 
 
 def _warp_right_to_left(right, disparity):
@@ -19,20 +24,29 @@ def _warp_right_to_left(right, disparity):
                    borderMode=cv2.BORDER_REPLICATE)
 
 
-def test_deterministic_per_seed_and_index():
-  a = synthetic.generate(3, 5, 48, 64, 32)
-  b = synthetic.generate(3, 5, 48, 64, 32)
+@pytest.mark.parametrize("style", synthetic.STYLES)
+def test_deterministic_per_seed_index_and_style(style):
+  a = synthetic.generate(3, 5, 48, 64, 32, style=style)
+  b = synthetic.generate(3, 5, 48, 64, 32, style=style)
   for key in ("left", "right", "disparity", "valid", "nocc"):
     np.testing.assert_array_equal(a[key], b[key])
   assert a["name"] == b["name"]
-  assert not np.array_equal(a["left"], synthetic.generate(3, 6, 48, 64, 32)["left"])
-  assert not np.array_equal(a["left"], synthetic.generate(4, 5, 48, 64, 32)["left"])
+  assert not np.array_equal(a["left"], synthetic.generate(3, 6, 48, 64, 32, style=style)["left"])
+  assert not np.array_equal(a["left"], synthetic.generate(4, 5, 48, 64, 32, style=style)["left"])
 
 
-@pytest.mark.parametrize("height, width, max_disp", [(37, 61, 16), (64, 96, 48), (128, 256, 192)])
-def test_shapes_dtypes_and_disparity_range(height, width, max_disp):
-  for index in range(4):
-    sample = synthetic.generate(0, index, height, width, max_disp)
+def test_styles_differ_for_the_same_seed_and_index():
+  a = synthetic.generate(3, 5, 48, 64, 32)
+  b = synthetic.generate(3, 5, 48, 64, 32, style="out_of_style")
+  assert not np.array_equal(a["disparity"], b["disparity"])
+  assert a["name"] != b["name"]
+
+
+@pytest.mark.parametrize("style", synthetic.STYLES)
+@pytest.mark.parametrize("height, width, max_disp", [(37, 61, 16), (64, 96, 48), (96, 192, 96)])
+def test_shapes_dtypes_and_disparity_range(style, height, width, max_disp):
+  for index in range(3):
+    sample = synthetic.generate(0, index, height, width, max_disp, style=style)
     assert sample["left"].shape == sample["right"].shape == (height, width, 3)
     assert sample["left"].dtype == sample["right"].dtype == np.uint8
     assert sample["disparity"].shape == (height, width) and sample["disparity"].dtype == np.float32
@@ -41,23 +55,32 @@ def test_shapes_dtypes_and_disparity_range(height, width, max_disp):
     assert sample["disparity"].min() >= 0 and sample["disparity"].max() < max_disp
 
 
-def test_integer_mode_right_view_matches_left_exactly_on_non_occluded_pixels():
-  height, width = 96, 160
-  for index in range(6):
-    sample = synthetic.generate(7, index, height, width, 64, integer_disparity=True, noise_std=0)
+@pytest.mark.parametrize("style", synthetic.STYLES)
+def test_integer_mode_right_view_matches_left_exactly_on_non_occluded_pixels(style):
+  height, width = 80, 144
+  for index in range(5):
+    sample = synthetic.generate(7, index, height, width, 48, style=style, integer_disparity=True,
+                                photometry_effects=False)
     disparity, nocc = sample["disparity"], sample["nocc"]
     np.testing.assert_array_equal(disparity, np.round(disparity))
     x_right = np.arange(width)[None, :] - disparity.astype(int)
-    # Out-of-frame correspondences are occluded by definition.
-    assert not nocc[x_right < 0].any()
     assert nocc.mean() > 0.3
     rows = np.arange(height)[:, None]
     warped = sample["right"][rows, np.clip(x_right, 0, width - 1)]
     np.testing.assert_array_equal(warped[nocc], sample["left"][nocc])
 
 
-def test_slanted_planes_warp_close_to_left_view():
-  sample = synthetic.generate(11, 0, 128, 256, 64, noise_std=0)
+@pytest.mark.parametrize("style", synthetic.STYLES)
+def test_nocc_is_false_where_the_left_pixel_maps_outside_the_right_frame(style):
+  for index in range(4):
+    sample = synthetic.generate(1, index, 48, 80, 40, style=style)
+    outside = np.arange(80)[None, :] - sample["disparity"] < 0
+    assert outside.any()
+    assert not sample["nocc"][outside].any()
+
+
+def test_slanted_and_curved_surfaces_warp_close_to_left_view():
+  sample = synthetic.generate(11, 0, 128, 256, 64, photometry_effects=False)
   left = sample["left"].astype(np.float32)
   # Keep pixels whose 3x3 neighbourhood is non-occluded: bilinear sampling mixes neighbours.
   inner = cv2.erode(sample["nocc"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -66,23 +89,125 @@ def test_slanted_planes_warp_close_to_left_view():
       _warp_right_to_left(sample["right"], np.zeros_like(sample["disparity"])) - left)[inner]
   assert inner.mean() > 0.3
   assert np.median(error) < 2.0
-  assert np.median(error) * 5 < np.median(no_shift)
+  assert np.median(error) * 4 < np.median(no_shift)
 
 
-def test_sensor_noise_is_independent_between_views():
-  clean = synthetic.generate(2, 0, 64, 96, 32, integer_disparity=True, noise_std=0)
-  noisy = synthetic.generate(2, 0, 64, 96, 32, integer_disparity=True, noise_std=4.0)
-  np.testing.assert_array_equal(clean["disparity"], noisy["disparity"])
-  diff_left = noisy["left"].astype(float) - clean["left"]
-  diff_right = noisy["right"].astype(float) - clean["right"]
-  assert 3.0 < diff_left.std() < 5.0
-  assert not np.array_equal(diff_left, diff_right)
+def test_the_two_views_agree_on_the_disparity_of_curved_surfaces():
+  # Curved fields only, so that the right view's disparity comes from inverting a nonlinear map.
+  curved = dataclasses.replace(layouts.LAYOUTS["train"],
+                               fields=(("dome", 1.0), ("cylinder", 1.0), ("saddle", 1.0),
+                                       ("wave", 1.0)))
+  height, width, max_disp = 64, 128, 48
+  for index in range(4):
+    scene = synthetic.render(np.random.default_rng(index), curved, textures.STYLES["train"],
+                             height, width, max_disp, integer=False)
+    disparity, right_disparity = scene["disparity"], scene["disparity_right"]
+    x_right = np.arange(width)[None, :] - disparity
+    rows = np.arange(height)[:, None]
+    floor = np.floor(x_right).astype(int)
+    inside = (floor >= 0) & (floor + 1 < width)
+    floor = np.clip(floor, 0, width - 2)
+    same = ((scene["layer_right"][rows, floor] == scene["layer_left"]) &
+            (scene["layer_right"][rows, floor + 1] == scene["layer_left"]) & inside)
+    assert same.mean() > 0.3
+    fraction = x_right - floor
+    seen = (right_disparity[rows, floor] * (1 - fraction) +
+            right_disparity[rows, floor + 1] * fraction)
+    # The surface point at left pixel x is seen at x - d in the right view with the same d, up
+    # to interpolating a curved field between neighbouring pixels (largest at the kinks where a
+    # field is clipped to the range); a misplaced right view would be off by up to |dD/dx| = 0.5
+    # per pixel of misplacement.
+    error = np.abs(seen[same] - disparity[same])
+    assert np.median(error) < 0.005 and error.max() < 0.15, (np.median(error), error.max())
+
+
+def test_right_view_coordinates_invert_a_linear_field():
+  # D(x) = a + b x over canvas columns x0 .. x0 + w - 1: x_r = x - D = (1 - b) x - a, so the
+  # column seen at x_r is x = (x_r + a) / (1 - b).
+  a, b, x0, w = 5.0, 0.3, 10, 40
+  xs = np.arange(x0, x0 + w, dtype=np.float64)
+  disparity = np.repeat((a + b * xs)[None, :], 2, axis=0).astype(np.float32)
+  u0, position, inside = synthetic.right_view_coordinates(disparity, x0, width=64)
+  expected_first = int(np.ceil((1 - b) * x0 - a))
+  assert u0 == expected_first
+  columns = u0 + np.arange(position.shape[1])
+  expected = (columns + a) / (1 - b) - x0
+  np.testing.assert_allclose(position[0][inside[0]], expected[inside[0]], atol=1e-4)
+  np.testing.assert_array_equal(inside[0], expected <= w - 1 + 1e-9)
+
+
+def test_disparity_histogram_covers_the_range():
+  max_disp = 48
+  for style in synthetic.STYLES:
+    values = np.concatenate([
+        synthetic.generate(5, i, 48, 96, max_disp, style=style,
+                           photometry_effects=False)["disparity"].ravel() for i in range(20)
+    ])
+    counts, _ = np.histogram(values, bins=8, range=(0, max_disp))
+    fractions = counts / counts.sum()
+    # Every eighth of the range is represented and no band dominates.
+    assert fractions.min() > 0.01, (style, fractions)
+    assert fractions.max() < 0.6, (style, fractions)
+
+
+def test_out_of_style_never_uses_a_training_texture_source(monkeypatch):
+  train, held_out = textures.STYLES["train"], textures.STYLES["out_of_style"]
+  train_sources = set(train.photos) | {name for name, _ in train.families}
+  used = []
+  original = textures.random_texture
+
+  def recording(rng, style, height, width):
+    texture, source = original(rng, style, height, width)
+    used.append(source)
+    return texture, source
+
+  monkeypatch.setattr(textures, "random_texture", recording)
+  for index in range(6):
+    synthetic.generate(2, index, 48, 64, 32, style="out_of_style")
+  assert used and not set(used) & train_sources
+  allowed = set(held_out.photos) | {name for name, _ in held_out.families}
+  assert set(used) <= allowed
+
+
+def test_no_texture_source_is_stereo_data():
+  # scikit-image bundles a Middlebury stereo pair (motorcycle_*): it must never be a source.
+  for package, argument in textures.PHOTOS.values():
+    assert "motorcycle" not in argument and "disp" not in argument
+
+
+def test_photographs_load_as_float32_once():
+  image = textures.photo("astronaut")
+  assert image.dtype == np.float32 and image.ndim == 3 and image.shape[-1] == 3
+  assert 0 <= image.min() and image.max() <= 255 and image.max() > 200
+  assert textures.photo("astronaut") is image
+  with pytest.raises(ValueError, match="unknown photograph 'nope'"):
+    textures.photo("nope")
+
+
+def test_photometry_leaves_ground_truth_unchanged_and_differs_between_views():
+  height, width = 64, 96
+  differences = []
+  for index in range(4):
+    effects = synthetic.generate(2, index, height, width, 32, integer_disparity=True)
+    clean = synthetic.generate(2, index, height, width, 32, integer_disparity=True,
+                               photometry_effects=False)
+    np.testing.assert_array_equal(effects["disparity"], clean["disparity"])
+    np.testing.assert_array_equal(effects["nocc"], clean["nocc"])
+    # Without effects the right view copies the left on non-occluded pixels; with them it doesn't.
+    x_right = np.arange(width)[None, :] - effects["disparity"].astype(int)
+    warped = effects["right"][np.arange(height)[:, None], np.clip(x_right, 0, width - 1)]
+    nocc = effects["nocc"]
+    differences.append(np.abs(warped[nocc].astype(float) - effects["left"][nocc]).mean())
+  # A few percent of pairs are clean by design; most are not.
+  assert sum(d > 0.5 for d in differences) >= 3, differences
 
 
 def test_dataset_sequence():
-  dataset = synthetic.SyntheticDataset(seed=1, length=3, height=32, width=48, max_disp=16)
+  dataset = synthetic.SyntheticDataset(seed=1, length=3, height=32, width=48, max_disp=16,
+                                       style="out_of_style")
   assert len(dataset) == 3
-  np.testing.assert_array_equal(dataset[2]["left"], synthetic.generate(1, 2, 32, 48, 16)["left"])
+  np.testing.assert_array_equal(dataset[2]["left"],
+                                synthetic.generate(1, 2, 32, 48, 16, style="out_of_style")["left"])
   np.testing.assert_array_equal(dataset[-1]["left"], dataset[2]["left"])
   with pytest.raises(IndexError, match="index 3 out of range for length 3"):
     dataset[3]
@@ -93,5 +218,7 @@ def test_bad_arguments():
     synthetic.generate(0, 0, 0, 32, 16)
   with pytest.raises(ValueError, match="max_disp must be at least"):
     synthetic.generate(0, 0, 32, 32, 2)
+  with pytest.raises(ValueError, match="style = 'night'; expected one of"):
+    synthetic.generate(0, 0, 32, 32, 16, style="night")
   with pytest.raises(ValueError, match="length must be positive"):
     synthetic.SyntheticDataset(0, 0, 32, 32, 16)

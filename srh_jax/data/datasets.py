@@ -31,12 +31,16 @@ lists its fields with their defaults:
     all 200 (2015) / 194 (2012) training pairs, as for a benchmark submission.
   middlebury_resolution: "Q", "H", "F" (MiddEval3) or "full" (2014 full-size, perfect calibration).
   synthetic_seed, synthetic_length, synthetic_val_length, synthetic_height, synthetic_width,
-    synthetic_max_disp, synthetic_integer_disparity, synthetic_noise_std: see synthetic.py; val
-    and test use seeds synthetic_seed + 1 and + 2.
+    synthetic_max_disp, synthetic_integer_disparity, synthetic_photometry, synthetic_noise_std:
+    see synthetic.generate; train, val, test and val_ood use seeds synthetic_seed + 0, 1, 2, 3;
+    val and val_ood have synthetic_val_length pairs.
   augment: training augmentation switches (transforms.default_augment_config); the crop size and
     batch size belong to the training config.
 
 Splits:
+  synthetic: train, val and test in the training style; val_ood (synthetic only) in the held-out
+    style of synthetic.py (photographs, procedural textures and layouts that train never uses),
+    validation that predicts transfer better than val does.
   sceneflow: train = FlyingThings3D TRAIN + Driving + Monkaa (35,454); val, test = FlyingThings3D
     TEST (see sceneflow_val_size). flyingthings_subset: train = train/, val and test = val/.
   kitti: train, val = the reproducible split of DATA.md; test = testing/ (no ground truth).
@@ -67,6 +71,8 @@ from srh_jax.data import transforms
 NAMES = ("synthetic", "sceneflow", "flyingthings_subset", "kitti2015", "kitti2012", "middlebury",
          "eth3d", "folder")
 SPLITS = ("train", "val", "test")
+# The synthetic data's extra split: validation in the held-out style (synthetic.STYLES).
+SYNTHETIC_SPLITS = SPLITS + ("val_ood",)
 
 KITTI2015_VAL = tuple(f"{i:06d}" for i in (1, 6, 26, 38, 43, 49, 67, 81, 89, 109, 122, 129, 132,
                                            141, 152, 159, 171, 179, 184, 187))
@@ -104,6 +110,8 @@ def default_data_config():
       "synthetic_width": 640,
       "synthetic_max_disp": 192,
       "synthetic_integer_disparity": False,
+      # View-dependent camera effects (exposure, gamma, colour, blur, noise, JPEG, highlights).
+      "synthetic_photometry": True,
       "synthetic_noise_std": 2.0,
       "augment": transforms.default_augment_config(),
   })
@@ -464,7 +472,7 @@ def build(config, split):
 
   Args:
     config: ConfigDict with the fields of `default_data_config()` (at least `name` and `root`).
-    split: "train", "val" or "test".
+    split: "train", "val" or "test"; for synthetic data also "val_ood".
 
   Returns:
     a sequence of sample dicts: `StereoDataset`, or `synthetic.SyntheticDataset`.
@@ -475,18 +483,25 @@ def build(config, split):
       says which path was expected).
   """
   _check_choice(config.name, NAMES, "data.name")
-  _check_choice(split, SPLITS, "split")
   if config.name == "synthetic":
+    _check_choice(split, SYNTHETIC_SPLITS, "split")
     length = config.synthetic_length if split == "train" else config.synthetic_val_length
-    dataset = synthetic.SyntheticDataset(seed=config.synthetic_seed + SPLITS.index(split),
-                                         length=length,
-                                         height=config.synthetic_height,
-                                         width=config.synthetic_width,
-                                         max_disp=config.synthetic_max_disp,
-                                         integer_disparity=config.synthetic_integer_disparity,
-                                         noise_std=config.synthetic_noise_std)
+    dataset = synthetic.SyntheticDataset(
+        seed=config.synthetic_seed + SYNTHETIC_SPLITS.index(split),
+        length=length,
+        height=config.synthetic_height,
+        width=config.synthetic_width,
+        max_disp=config.synthetic_max_disp,
+        style="out_of_style" if split == "val_ood" else "train",
+        integer_disparity=config.synthetic_integer_disparity,
+        photometry_effects=config.synthetic_photometry,
+        noise_std=config.synthetic_noise_std)
     logging.info("Synthetic %s split: %r", split, dataset)
     return dataset
+  if split == "val_ood":
+    raise ValueError(f"split 'val_ood' exists for data.name = 'synthetic' only, not "
+                     f"{config.name!r}; use 'val' or 'test'")
+  _check_choice(split, SPLITS, "split")
   if not config.root:
     raise ValueError(
         f"data.root is empty: set --config.data.root to the directory of the {config.name} dataset")

@@ -1,0 +1,350 @@
+"""Scene layouts for synthetic.py: where the surfaces are and what disparity each one has.
+
+A scene is a list of layers on a canvas of the left view's rows and `width + max_disp` columns
+(the columns right of the frame are seen by the right camera). Each layer is a box of the canvas,
+a coverage mask over the box and a left-view disparity field D(x, y) over the whole box, with
+|dD/dx| <= MAX_DX so that the map x -> x - D(x, y) is strictly increasing along every row and the
+layer can be rendered into the right view by inverting it (synthetic.py). The layers are:
+  a far background (smallish, possibly slanted disparities) that covers the canvas;
+  sometimes a ground plane, its disparity rising linearly from a horizon row to the bottom;
+  objects: polygons, ellipses, boxes, poles, wires, fences, rings, frames and shapes with
+    cut-outs, each a plane or a curved field (dome, cylinder, saddle, wave), floating at a random
+    depth or standing on the ground plane.
+`Layout` holds the knobs; LAYOUTS["out_of_style"] uses field kinds, clutter and camera heights
+that LAYOUTS["train"] never does.
+
+Example:
+  layers = layouts.random_layers(rng, layouts.LAYOUTS["train"], 256, 512, 96, integer=False)
+"""
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+# Bound on |dD/dx| of every field: keeps x - D(x, y) strictly increasing (slope >= 0.5).
+MAX_DX = 0.5
+# Disparities stay this far inside [0, max_disp): bilinear rendering may blend neighbours.
+MARGIN = 0.5
+_SHIFT = 4  # subpixel bits for cv2 drawing
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+  """The random choices of a scene layout.
+
+  Attributes:
+    fields: (kind, weight) pairs; kinds: "plane", "dome", "cylinder", "saddle", "wave".
+    shapes: (kind, weight) pairs; kinds: "polygon", "ellipse", "box", "pole", "wire", "fence",
+      "ring", "frame", "cutout".
+    objects: (low, high) number of objects, high exclusive.
+    ground_probability: chance of a ground plane.
+    horizon: (low, high) horizon row as a fraction of the height.
+    standing_probability: chance that an object stands on the ground (when there is one).
+    background_max: the background's disparity stays below this fraction of max_disp.
+  """
+  fields: tuple
+  shapes: tuple
+  objects: tuple
+  ground_probability: float
+  horizon: tuple
+  standing_probability: float
+  background_max: float
+
+
+LAYOUTS = {
+    "train":
+        Layout(fields=(("plane", 3.0), ("dome", 1.0), ("cylinder", 1.0)),
+               shapes=(("polygon", 3.0), ("ellipse", 2.0), ("box", 2.0), ("pole", 1.0),
+                       ("wire", 0.7), ("fence", 0.6), ("ring", 0.6), ("frame", 0.5),
+                       ("cutout", 0.7)),
+               objects=(6, 18),
+               ground_probability=0.6,
+               horizon=(0.25, 0.65),
+               standing_probability=0.5,
+               background_max=0.35),
+    "out_of_style":
+        Layout(fields=(("plane", 1.0), ("saddle", 1.0), ("wave", 1.0)),
+               shapes=(("polygon", 1.0), ("box", 1.0), ("pole", 1.5), ("wire", 1.5),
+                       ("fence", 1.0), ("frame", 1.0), ("cutout", 1.0)),
+               objects=(12, 25),
+               ground_probability=0.8,
+               horizon=(0.05, 0.25),
+               standing_probability=0.7,
+               background_max=0.2),
+}
+
+
+@dataclasses.dataclass
+class Layer:
+  """One surface of the scene.
+
+  Attributes:
+    box: (x0, x1, y0, y1) canvas box, ends exclusive.
+    mask: bool (y1 - y0, x1 - x0), where the surface is.
+    disparity: float32 (y1 - y0, x1 - x0), its left-view disparity over the whole box.
+    horizon: for the ground plane, its horizon row (its texture is mapped in perspective);
+      None for other layers.
+  """
+  box: tuple
+  mask: np.ndarray
+  disparity: np.ndarray
+  horizon: float | None = None
+
+
+def _choose(rng, pairs):
+  names, weights = zip(*pairs)
+  return names[rng.choice(len(names), p=np.asarray(weights) / np.sum(weights))]
+
+
+def _draw_mask(kind, rng, size, height, width):
+  """Shape mask drawn around the origin, with its own box.
+
+  Args:
+    kind: a shape kind of Layout.shapes.
+    rng: np.random.Generator.
+    size: typical radius in pixels.
+    height, width: canvas size, for the poles' length.
+
+  Returns:
+    (mask, low): mask uint8 (h, w), 1 inside; low (2,) int, the position (x, y) of the mask's
+    pixel (0, 0) relative to the shape's anchor point (a pole's or fence's foot, another
+    shape's centre).
+  """
+  if kind == "pole":
+    length = rng.uniform(0.3, 1.2) * height
+    thick = rng.uniform(1, 6)
+    angle = rng.normal(np.pi / 2, 0.08)
+    ends = np.array([[0, 0], [length * np.cos(angle), -length * np.sin(angle)]])
+    return _polylines([ends], thick)
+  if kind == "wire":
+    length = rng.uniform(0.4, 1.5) * width
+    angle = rng.normal(0, 0.3)
+    sag = rng.uniform(0, 0.1) * length
+    t = np.linspace(-0.5, 0.5, 24)
+    points = np.stack([t * length * np.cos(angle), t * length * np.sin(angle) +
+                       sag * (1 - 4 * t**2)], -1)
+    return _polylines([points], rng.uniform(1, 3))
+  if kind == "fence":
+    count = rng.integers(4, 14)
+    gap = rng.uniform(4, 24)
+    thick = rng.uniform(1.5, min(8, gap - 1.5))
+    tall = rng.uniform(0.1, 0.45) * height
+    bars = [np.array([[i * gap, 0], [i * gap, -tall]]) for i in range(count)]
+    rails = [np.array([[0, -f * tall], [(count - 1) * gap, -f * tall]]) for f in (0.15, 0.85)]
+    return _polylines(bars + rails, thick)
+  angles = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+  aspect = rng.uniform(0.3, 1.0)
+  if kind == "box" or kind == "frame":
+    half = np.array([size, size * aspect]) if rng.random() < 0.5 else np.array(
+        [size * aspect, size])
+    outline = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+  elif kind == "polygon" or kind == "cutout":
+    count = rng.integers(3, 12)
+    star = rng.random() < 0.3
+    angles = np.sort(rng.uniform(0, 2 * np.pi, count)) if not star else np.linspace(
+        0, 2 * np.pi, 2 * count, endpoint=False)
+    radii = size * (np.where(np.arange(len(angles)) % 2 == 0, 1.0, rng.uniform(0.35, 0.7))
+                    if star else rng.uniform(0.5, 1.0, len(angles)))
+    outline = np.stack([radii * np.cos(angles), radii * np.sin(angles)], -1)
+  else:  # ellipse, ring
+    outline = np.stack([size * np.cos(angles), size * aspect * np.sin(angles)], -1)
+  theta = rng.uniform(0, 2 * np.pi) if kind != "box" else rng.normal(0, 0.05)
+  rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+  outline = outline @ rotation.T
+  holes = []
+  if kind in ("ring", "frame"):
+    holes.append(outline * rng.uniform(0.45, 0.85))
+  elif kind == "cutout":
+    for _ in range(rng.integers(1, 5)):
+      centre = rng.uniform(-0.4, 0.4, 2) * size
+      radius = rng.uniform(0.06, 0.25) * size
+      holes.append(centre + radius * np.stack([np.cos(angles), np.sin(angles)], -1))
+  mask, offset = _fill(outline, 1)
+  for hole in holes:
+    cv2.fillPoly(mask, [_fixed(hole - offset)], 0, lineType=cv2.LINE_8, shift=_SHIFT)
+  return mask, offset
+
+
+def _fixed(points):
+  """Vertices in cv2's fixed point with _SHIFT fractional bits."""
+  return np.round(points * (1 << _SHIFT)).astype(np.int32)
+
+
+def _bounds(points, pad):
+  low = np.floor(points.min(0)).astype(int) - pad
+  high = np.ceil(points.max(0)).astype(int) + pad + 1
+  return low, high
+
+
+def _fill(outline, pad):
+  low, high = _bounds(outline, pad)
+  mask = np.zeros((high[1] - low[1], high[0] - low[0]), np.uint8)
+  cv2.fillPoly(mask, [_fixed(outline - low)], 1, lineType=cv2.LINE_8, shift=_SHIFT)
+  return mask, low
+
+
+def _polylines(lines, thick):
+  pad = int(np.ceil(thick)) + 1
+  low, high = _bounds(np.concatenate(lines), pad)
+  mask = np.zeros((high[1] - low[1], high[0] - low[0]), np.uint8)
+  # cv2 line thickness is whole pixels; the subpixel position still varies.
+  cv2.polylines(mask, [_fixed(line - low) for line in lines], False, 1,
+                thickness=max(1, int(round(thick))), lineType=cv2.LINE_8, shift=_SHIFT)
+  return mask, low
+
+
+def _variation(kind, rng, xs, ys, centre, size):
+  """Zero-mean-ish disparity variation of a field kind over the grid (float64)."""
+  dx, dy = xs - centre[0], ys - centre[1]
+  if kind == "plane":
+    slope = rng.uniform(-0.3, 0.3, 2) if rng.random() < 0.8 else np.zeros(2)
+    return slope[0] * dx + slope[1] * dy
+  angle = rng.uniform(0, np.pi)
+  along = np.cos(angle) * dx + np.sin(angle) * dy
+  across = -np.sin(angle) * dx + np.cos(angle) * dy
+  amplitude = rng.uniform(0.1, 0.6) * size * rng.choice([-1.0, 1.0])
+  if kind == "dome":
+    return amplitude * (1 - (dx**2 + dy**2) / size**2)
+  if kind == "cylinder":
+    return amplitude * (1 - across**2 / size**2)
+  if kind == "saddle":
+    return amplitude * (along**2 - across**2) / size**2
+  if kind == "wave":
+    return amplitude * 0.3 * np.sin(2 * np.pi * along / (size * rng.uniform(0.5, 2.0)))
+  raise ValueError(f"layouts: unknown field kind {kind!r}")
+
+
+def fit_field(variation, mask, target, low, high):
+  """Scales a variation to |d/dx| <= MAX_DX and to fit [low, high] on the mask, then offsets it.
+
+  Args:
+    variation: (h, w) float64 disparity variation over the layer's box.
+    mask: bool (h, w), not empty; the variation is scaled to fit the range where it is True.
+    target: wanted disparity at variation 0; moved as little as needed to fit the range.
+    low, high: the range.
+
+  Returns:
+    float32 (h, w) field = offset + scale * variation.
+  """
+  if variation.shape[1] > 1:
+    steepest = np.abs(np.diff(variation, axis=1)).max()
+    if steepest > MAX_DX:
+      variation = variation * (MAX_DX / steepest)
+  values = variation[mask]
+  span = values.max() - values.min()
+  if span > 0.9 * (high - low):
+    variation = variation * (0.9 * (high - low) / span)
+    values = values * (0.9 * (high - low) / span)
+  offset = np.clip(target, low - values.min(), high - values.max())
+  # Clipping (1-Lipschitz, so the slope bound holds) keeps the box outside the mask in range too.
+  return np.clip(offset + variation, low, high).astype(np.float32)
+
+
+def _ground(rng, layout, height, canvas_width, max_disp, integer):
+  """The ground plane: disparity d_h at the horizon row rising linearly to the bottom."""
+  horizon = rng.uniform(*layout.horizon) * height
+  top = int(np.ceil(horizon))
+  if top >= height - 1:
+    return None
+  low, high = MARGIN, max_disp - MARGIN
+  at_horizon = rng.uniform(low, layout.background_max * max_disp)
+  at_bottom = rng.uniform(0.4, 0.98) * max_disp
+  ys = np.arange(top, height, dtype=np.float64)[:, None]
+  xs = np.arange(canvas_width, dtype=np.float64)[None, :]
+  field = at_horizon + (at_bottom - at_horizon) * (ys - horizon) / (height - horizon)
+  if integer:
+    field = np.round(field) + 0 * xs
+  else:
+    # A little roll of the camera.
+    field = field + rng.normal(0, 0.01) * (xs - canvas_width / 2)
+  field = np.clip(field, low, high).astype(np.float32)
+  return Layer((0, canvas_width, top, height), np.ones(field.shape, bool), field, horizon=horizon)
+
+
+def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer):
+  """One object layer, or None if it falls outside the canvas."""
+  low, high = MARGIN, max_disp - MARGIN
+  kind = _choose(rng, layout.shapes)
+  standing = ground is not None and rng.random() < layout.standing_probability
+  if standing:
+    # On the ground: its lowest row touches the ground at row y_b, just in front of it.
+    y_b = rng.uniform(ground.horizon + 2, 1.1 * height)
+    row = int(np.clip(np.floor(y_b) - ground.box[2], 0, ground.disparity.shape[0] - 1))
+    target = float(ground.disparity[row].mean()) + 1.0
+  else:
+    target = rng.uniform(0.03, 0.97) * max_disp
+  # Nearer objects look larger, as in a real scene.
+  size = (np.exp(rng.uniform(np.log(0.03), np.log(0.3))) * np.sqrt(height * width) *
+          (0.5 + target / max_disp))
+  mask, corner = _draw_mask(kind, rng, size, height, width)
+  x_anchor = rng.uniform(-0.1 * width, width + 0.5 * target)
+  if standing:
+    origin = np.array([x_anchor, y_b]) + corner - [0, corner[1] + mask.shape[0]]
+    centre = (x_anchor, y_b)
+  else:
+    y_anchor = rng.uniform(-0.1 * height, 1.1 * height)
+    origin = np.array([x_anchor, y_anchor]) + corner
+    centre = (x_anchor, y_anchor)
+  x0, y0 = int(np.floor(origin[0])), int(np.floor(origin[1]))
+  x1, y1 = x0 + mask.shape[1], y0 + mask.shape[0]
+  cx0, cx1, cy0, cy1 = max(x0, 0), min(x1, canvas_width), max(y0, 0), min(y1, height)
+  if cx0 >= cx1 or cy0 >= cy1:
+    return None
+  mask = mask[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0].astype(bool)
+  if not mask.any():
+    return None
+  if integer:
+    field = np.full(mask.shape, float(np.clip(np.round(target), np.ceil(low), np.floor(high))),
+                    np.float32)
+  else:
+    xs = np.arange(cx0, cx1, dtype=np.float64)[None, :]
+    ys = np.arange(cy0, cy1, dtype=np.float64)[:, None]
+    variation = np.broadcast_to(
+        _variation(_choose(rng, layout.fields), rng, xs, ys, centre, size), mask.shape)
+    if standing:
+      # Upright in the world: constant along image columns, as its bottom row.
+      variation = np.broadcast_to(variation[-1:], mask.shape)
+    field = fit_field(variation, mask, target, low, high)
+  return Layer((cx0, cx1, cy0, cy1), mask, field)
+
+
+def random_layers(rng, layout, height, width, max_disp, integer):
+  """Draws the layers of one scene, background first.
+
+  Args:
+    rng: np.random.Generator.
+    layout: a Layout.
+    height, width: the left view's size; the canvas is width + ceil(max_disp) wide.
+    max_disp: exclusive bound on every disparity.
+    integer: fronto-parallel objects at integer disparities, ground at an integer disparity per
+      row: every right-view pixel then shows a canvas pixel exactly, and the right view is an
+      exact copy of the left on non-occluded pixels.
+
+  Returns:
+    list of Layer; the first covers the whole canvas.
+  """
+  canvas_width = width + int(np.ceil(max_disp))
+  low, high = MARGIN, layout.background_max * max_disp
+  full = np.ones((height, canvas_width), bool)
+  if integer:
+    background = np.full(full.shape, float(rng.integers(int(np.ceil(low)), int(high) + 1)),
+                         np.float32)
+  else:
+    xs = np.arange(canvas_width, dtype=np.float64)[None, :]
+    ys = np.arange(height, dtype=np.float64)[:, None]
+    slope = rng.uniform(-1, 1, 2) * (high - low) / np.array([canvas_width, height])
+    # Mostly far, sometimes a nearer wall; slanted up to the whole range across the canvas.
+    background = fit_field(slope[0] * xs + slope[1] * ys + 0 * full, full,
+                           low + (high - low) * rng.random()**1.5, low, high)
+  layers = [Layer((0, canvas_width, 0, height), full, background)]
+  ground = None
+  if rng.random() < layout.ground_probability:
+    ground = _ground(rng, layout, height, canvas_width, max_disp, integer)
+    if ground is not None:
+      layers.append(ground)
+  for _ in range(rng.integers(*layout.objects)):
+    layer = _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
+    if layer is not None:
+      layers.append(layer)
+  return layers

@@ -58,6 +58,28 @@ def _layer_texture(rng, style, layer):
                              borderMode=cv2.BORDER_REFLECT_101)
 
 
+def _shade(rng, texture, disparity):
+  """Diffuse shading from the slope of the disparity field, so curved surfaces look curved.
+
+  It belongs to the surface, not to a camera: both views sample the shaded texture.
+
+  Args:
+    rng: np.random.Generator.
+    texture: float32 (h, w, 3).
+    disparity: float32 (h, w), the layer's field.
+
+  Returns:
+    float32 (h, w, 3).
+  """
+  if min(disparity.shape) < 2:
+    return texture
+  light = rng.normal(0, 1, 2)
+  light *= rng.uniform(0, 1.5) / max(np.hypot(*light), 1e-6)
+  slope_y, slope_x = np.gradient(disparity)
+  factor = np.clip(1 + light[0] * slope_x + light[1] * slope_y, 0.3, 1.7).astype(np.float32)
+  return texture * factor[..., None]
+
+
 def right_view_coordinates(disparity, x0, width):
   """Inverts x -> x - D(x, y) along each row of a layer's box.
 
@@ -73,35 +95,40 @@ def right_view_coordinates(disparity, x0, width):
     column is reached.
   """
   height, box_width = disparity.shape
-  x_right = np.arange(x0, x0 + box_width, dtype=np.float64)[None, :] - disparity
+  # float32 resolves 1e-4 px at canvas widths of thousands of columns.
+  x_right = np.arange(x0, x0 + box_width, dtype=np.float32)[None, :] - disparity
   u0 = max(int(np.ceil(x_right[:, 0].min())), 0)
   u1 = min(int(np.floor(x_right[:, -1].max())) + 1, width)
   if u0 >= u1:
     return None
-  columns = np.arange(u0, u1, dtype=np.float64)
-  # All rows at once: offset each row so that the concatenation stays sorted, then one search.
-  stride = max(x_right.max(), u1) - min(x_right.min(), u0) + 2.0
-  offsets = stride * np.arange(height)[:, None]
-  j = np.searchsorted((x_right + offsets).ravel(), (columns[None, :] + offsets).ravel(), "right")
-  j = j.reshape(height, -1) - 1 - box_width * np.arange(height)[:, None]
+  columns = np.arange(u0, u1, dtype=np.float32)
+  # j(u) = (number of box columns with x_r <= u) - 1, for all rows at once: each box column
+  # counts from right-view column ceil(x_r) on, so a histogram of those starts, accumulated
+  # along the row, gives the counts (x_r is increasing, so j is the column just left of u).
+  count = u1 - u0
+  starts = np.clip(np.ceil(x_right) - u0, 0, count).astype(np.int64)
+  starts += (count + 1) * np.arange(height)[:, None]
+  histogram = np.bincount(starts.ravel(), minlength=height * (count + 1)).astype(np.int32)
+  j = np.cumsum(histogram.reshape(height, count + 1)[:, :count], axis=1, dtype=np.int32) - 1
   inside = (j >= 0) & (columns[None, :] <= x_right[:, -1:])
   if box_width == 1:
     return u0, np.zeros(inside.shape, np.float32), inside & (j == 0)
   j = np.clip(j, 0, box_width - 2)
-  rows = np.arange(height)[:, None]
-  left_x, right_x = x_right[rows, j], x_right[rows, j + 1]
+  flat = j + box_width * np.arange(height, dtype=np.int32)[:, None]
+  left_x, right_x = np.take(x_right, flat), np.take(x_right, flat + 1)
   fraction = np.clip((columns[None, :] - left_x) / (right_x - left_x), 0.0, 1.0)
-  return u0, (j + fraction).astype(np.float32), inside
+  return u0, j.astype(np.float32) + fraction, inside
 
 
 def _composite(view, box, mask, disparity, colour, layer):
   """z-buffer update of one view's (zbuffer, image, ids) over box (x0, x1, y0, y1)."""
   x0, x1, y0, y1 = box
   zbuffer, image, ids = view
-  nearer = mask & (disparity > zbuffer[y0:y1, x0:x1])
-  np.copyto(zbuffer[y0:y1, x0:x1], disparity, where=nearer)
-  np.copyto(image[y0:y1, x0:x1], colour, where=nearer[..., None])
-  np.copyto(ids[y0:y1, x0:x1], layer, where=nearer)
+  nearer = (mask & (disparity > zbuffer[y0:y1, x0:x1])).view(np.uint8)
+  # cv2.copyTo writes into the views in place, several times faster than np.copyto(where=).
+  cv2.copyTo(np.ascontiguousarray(disparity, np.float32), nearer, zbuffer[y0:y1, x0:x1])
+  cv2.copyTo(np.ascontiguousarray(colour), nearer, image[y0:y1, x0:x1])
+  cv2.copyTo(np.full(nearer.shape, layer, np.int16), nearer, ids[y0:y1, x0:x1])
 
 
 def render(rng, layout, texture_style, height, width, max_disp, integer):
@@ -126,6 +153,8 @@ def render(rng, layout, texture_style, height, width, max_disp, integer):
   for index, layer in enumerate(layers):
     x0, x1, y0, y1 = layer.box
     texture = _layer_texture(rng, texture_style, layer)
+    if index > 0 and layer.horizon is None:
+      texture = _shade(rng, texture, layer.disparity)
     if x0 < width:
       end = min(x1, width) - x0
       _composite(views[0], (x0, x0 + end, y0, y1), layer.mask[:, :end], layer.disparity[:, :end],
@@ -134,18 +163,14 @@ def render(rng, layout, texture_style, height, width, max_disp, integer):
     if inverse is None:
       continue
     u0, position, inside = inverse
-    rows = np.broadcast_to(np.arange(y1 - y0, dtype=np.float32)[:, None], position.shape)
+    rows = np.repeat(np.arange(y1 - y0, dtype=np.float32)[:, None], position.shape[1], axis=1)
     colour = cv2.remap(texture, position, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    # The disparity exactly (cv2.remap rounds positions to 1/32 px), so both views agree.
-    column = np.minimum(position.astype(np.int64), max(x1 - x0 - 2, 0))
-    fraction = position - column
-    box_rows = np.arange(y1 - y0)[:, None]
-    following = np.minimum(column + 1, x1 - x0 - 1)
-    disparity = (layer.disparity[box_rows, column] * (1 - fraction) +
-                 layer.disparity[box_rows, following] * fraction)
-    nearest = np.minimum(np.rint(position).astype(np.int64), x1 - x0 - 1)
-    mask = inside & layer.mask[box_rows, nearest]
-    _composite(views[1], (u0, u0 + position.shape[1], y0, y1), mask, disparity, colour, index)
+    coverage = cv2.remap(layer.mask.view(np.uint8), position, rows, cv2.INTER_NEAREST)
+    # The point at box column p is seen at u = x0 + p - D, so its disparity is x0 + p - u: exact,
+    # where sampling D with cv2.remap would round p to 1/32 px.
+    disparity = position + np.float32(x0 - u0) - np.arange(position.shape[1], dtype=np.float32)
+    _composite(views[1], (u0, u0 + position.shape[1], y0, y1), inside & coverage.view(bool),
+               disparity, colour, index)
   (disparity, left, layer_left), (disparity_right, right, layer_right) = views
   return {
       "left": left,

@@ -153,14 +153,17 @@ def _warp(source, matrix, height, width, border):
 
 def _recolour(rng, image):
   """Random saturation, contrast, brightness and colour balance; greyscale sometimes."""
-  grey = image.mean(axis=-1, keepdims=True)
   saturation = 0.0 if rng.random() < 0.15 else rng.uniform(0.4, 1.5)
   contrast = np.exp(rng.normal(0, 0.3))
-  balance = np.exp(rng.normal(0, 0.15, 3)).astype(np.float32)
-  mean = float(grey.mean())
+  balance = np.exp(rng.normal(0, 0.15, 3))
   target = rng.uniform(60, 190)
-  image = grey + np.float32(saturation) * (image - grey)
-  return (image - mean) * np.float32(contrast) * balance + np.float32(target)
+  # grey + s (I - grey) with grey the channel mean, then (. - mean) * contrast * balance +
+  # target: one affine colour map, applied by cv2.transform in a single pass.
+  mixing = saturation * np.eye(3) + (1 - saturation) / 3 * np.ones((3, 3))
+  gains = (contrast * balance)[:, None]
+  mean = float(image[::4, ::4].mean())
+  matrix = np.concatenate([gains * mixing, target - gains * mean], axis=1)
+  return cv2.transform(image, matrix)
 
 
 def _colours(rng, count):

@@ -24,6 +24,7 @@ import numpy as np
 
 from benchmarks import common
 from srh_jax import host_memory
+from srh_jax.models import srhnet
 
 _CONCURRENCY = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED"}
 _MEMORY = host_memory.CPU_MEMORY_SCHEDULER
@@ -40,7 +41,7 @@ def main():
   parser.add_argument("--size", default="256x512")
   parser.add_argument("--max_disp", type=int, default=192)
   parser.add_argument("--regression", default="streaming", choices=("volume", "streaming"))
-  parser.add_argument("--dtype", default="float32", choices=sorted(common.DTYPES))
+  parser.add_argument("--dtype", default="float32", choices=srhnet.DTYPES)
   parser.add_argument("--a", default="default", choices=sorted(VARIANTS))
   parser.add_argument("--b", default="memory", choices=sorted(VARIANTS))
   parser.add_argument("--rounds", type=int, default=7)
@@ -51,9 +52,9 @@ def main():
   compiled, fargs = {}, None
   for name in (args.a, args.b):
     backend, options, remat_features = VARIANTS[name]
-    model = common.make_model("srh", args.max_disp, args.regression, remat, args.dtype,
-                              remat_features=remat_features and args.mode == "train",
-                              conv_backend=backend)
+    model = srhnet.SRHNet(max_disp=args.max_disp, regression=args.regression, remat=remat,
+                          dtype=args.dtype, remat_features=remat_features and args.mode == "train",
+                          conv_backend=backend)
     fn, fargs = common.pass_args(model, args.mode, 1, height, width,
                                  common.init_variables(model))
     compiled[name] = jax.jit(fn, compiler_options=options).lower(*fargs).compile()

@@ -24,11 +24,12 @@ import tempfile
 WORKER = """
 import sys
 from benchmarks import common, speed
+from srh_jax.models import srhnet
 mode, size, runs = sys.argv[1], sys.argv[2], int(sys.argv[3])
 height, width = common.parse_size(size)
 train = mode == "train"
-model = common.make_model("srh", 192, "streaming", "step" if train else "none", "float32",
-                          remat_features=train)
+model = srhnet.SRHNet(max_disp=192, regression="streaming", remat="step" if train else "none",
+                      remat_features=train)
 fn, args = common.pass_args(model, mode, 1, height, width, common.init_variables(model))
 compiled = common.compile_pass(fn, args, mode)
 print(speed.timed(compiled, args, 1, runs)[0])

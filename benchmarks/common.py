@@ -4,8 +4,9 @@ Not a script: `memory_scaling.py` and `speed.py` import it (run them from the
 repository root with PYTHONPATH=.). XLA reads XLA_FLAGS when jax is first imported,
 so the scripts set it from their --xla_flags option before importing this module.
 
-A training step here is the gradient of the training loss with respect to the
-parameters (value_and_grad, BatchNorm statistics updated); no optimiser update.
+A training step here is the gradient of the training loss (`train_lib.compute_loss`, the
+loss train.py optimises) with respect to the parameters, BatchNorm statistics updated; no
+optimiser update. Models are built as everywhere else: `srhnet.SRHNet(max_disp=..., **fields)`.
 """
 
 import os
@@ -19,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from srh_jax import host_memory
+from srh_jax import train_lib
 from srh_jax.models import aggregation
 from srh_jax.models import cost
 from srh_jax.models import srhnet
@@ -26,7 +28,6 @@ from srh_jax.ops import conv
 
 # Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.
 LOSS_WEIGHTS = {"srh": (0.4, 1.2), "stacked_gru": (1.0,), "cnn3d": (0.5, 0.7, 1.0)}
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 GIB = 2.0 ** 30
 
 
@@ -42,13 +43,6 @@ def parse_size(text):
 def csv(kind):
   """An argparse type for comma-separated lists of `kind`."""
   return lambda text: [kind(v) for v in text.split(",") if v]
-
-
-def make_model(aggregation_name="srh", max_disp=192, regression_mode="volume", remat="step",
-               dtype="float32", remat_features=False, conv_backend="auto"):
-  return srhnet.SRHNet(max_disp=max_disp, aggregation=aggregation_name, remat=remat,
-                       remat_features=remat_features, regression=regression_mode,
-                       dtype=DTYPES[dtype], conv_backend=conv_backend)
 
 
 def init_variables(model, seed=0):
@@ -70,27 +64,21 @@ def ground_truth(batch, height, width, max_disp, seed=0):
                             0.0, float(max_disp))
 
 
-def smooth_l1(pred, gt, mask):
-  err = jnp.abs(pred - gt)
-  loss = jnp.where(err < 1.0, 0.5 * err * err, err - 0.5)
-  return jnp.sum(jnp.where(mask, loss, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
-
-
 def eval_fn(model):
   """(variables, left, right) -> (B, H, W) disparity."""
   return lambda variables, left, right: model.apply(variables, left, right)
 
 
 def train_fn(model):
-  """(variables, left, right, gt) -> ((loss, batch_stats), grads w.r.t. params)."""
+  """(variables, left, right, gt) -> ((loss, aux), grads w.r.t. params) of
+  `train_lib.compute_loss`, every pixel's ground truth valid (the loss still covers only
+  0 < gt < max_disp)."""
   weights = LOSS_WEIGHTS[model.aggregation]
 
   def loss_fn(params, batch_stats, left, right, gt):
-    disps, updates = model.apply({"params": params, "batch_stats": batch_stats}, left, right,
-                                 train=True, mutable=["batch_stats"])
-    mask = (gt > 0) & (gt < model.max_disp)
-    loss = sum(w * smooth_l1(d, gt, mask) for w, d in zip(weights, disps))
-    return loss, updates["batch_stats"]
+    batch = {"left": left, "right": right, "disparity": gt, "valid": jnp.ones(gt.shape, bool)}
+    return train_lib.compute_loss(params, batch_stats, batch, model=model,
+                                  max_disp=model.max_disp, loss_weights=weights)
 
   grad = jax.value_and_grad(loss_fn, has_aux=True)
   return lambda variables, left, right, gt: grad(variables["params"], variables["batch_stats"],

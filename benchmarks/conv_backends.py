@@ -63,8 +63,8 @@ def main():
   totals = {}
   for dtype in args.dtypes:
     for h, w, cin, cout, stride in SHAPES:
-      x = jnp.asarray(rng.normal(size=(1, h, w, cin)), common.DTYPES[dtype])
-      kernel = jnp.asarray(rng.normal(size=(3, 3, cin, cout)) * 0.1, common.DTYPES[dtype])
+      x = jnp.asarray(rng.normal(size=(1, h, w, cin)), dtype)
+      kernel = jnp.asarray(rng.normal(size=(3, 3, cin, cout)) * 0.1, dtype)
       t = {(b, k): seconds(b, k, x, kernel, stride, args.repeats)
            for b in ("xla", "onednn") for k in ("forward", "gradients")}
       for key, value in t.items():

@@ -36,10 +36,12 @@ def worker(config, limit_gib, run_pass):
   one pass; prints JSON lines."""
   import jax
   from benchmarks import common
+  from srh_jax.models import srhnet
 
-  model = common.make_model(config["aggregation"], config["max_disp"], config["regression"],
-                            config["remat"], config["dtype"], config["remat_features"],
-                            config["conv_backend"])
+  model = srhnet.SRHNet(max_disp=config["max_disp"], aggregation=config["aggregation"],
+                        regression=config["regression"], remat=config["remat"],
+                        dtype=config["dtype"], remat_features=config["remat_features"],
+                        conv_backend=config["conv_backend"])
   height, width = common.parse_size(config["size"])
   variables = common.init_variables(model)
   fn, args = common.pass_args(model, config["mode"], config["batch"], height, width, variables)
@@ -216,6 +218,7 @@ def plot(records, path_size, path_disp, plot_max_disp, plot_size, plot_train_siz
 def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   from benchmarks import common
+  from srh_jax.models import srhnet
   parser.add_argument("--aggregations", type=common.csv(str), default="srh,stacked_gru,cnn3d")
   parser.add_argument("--modes", type=common.csv(str), default="eval,train")
   parser.add_argument("--regressions", type=common.csv(str), default="volume,streaming")
@@ -226,7 +229,7 @@ def main():
                       help="training also rematerialises the feature extractor's blocks")
   parser.add_argument("--conv_backend", default="xla", choices=("xla", "onednn"),
                       help="where the 2-D convolutions run (srh_jax.ops.conv.conv_backend)")
-  parser.add_argument("--dtype", default="float32", choices=sorted(common.DTYPES))
+  parser.add_argument("--dtype", default="float32", choices=srhnet.DTYPES)
   parser.add_argument("--batch", type=int, default=1)
   parser.add_argument("--xla_flags", default=os.environ.get("XLA_FLAGS", ""))
   parser.add_argument("--rss", action=argparse.BooleanOptionalAction, default=True,

@@ -111,6 +111,7 @@ def main():
   import jax
   import numpy as np
   from benchmarks import common
+  from srh_jax.models import srhnet
   from srh_jax.ops import conv
 
   backend = conv.resolve_conv_backend(args.conv_backend)
@@ -118,7 +119,7 @@ def main():
   train_sizes = [common.parse_size(s) for s in args.train_sizes.split(",")]
   rows, stages, rates = [], [], {}
   for dtype in args.dtypes.split(","):
-    rates[dtype] = matmul_rate(common.DTYPES[dtype], args.matmul_size, args.runs)
+    rates[dtype] = matmul_rate(dtype, args.matmul_size, args.runs)
     print(f"dense matmul {dtype}: {rates[dtype] / 1e9:.0f} GFLOP/s (load "
           f"{common.load_average()[0]:.1f})", flush=True)
   result = {"machine": common.machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC",
@@ -137,8 +138,8 @@ def main():
 
   for agg in args.aggregations.split(","):
     for dtype in args.dtypes.split(","):
-      model = common.make_model(agg, args.max_disp, args.regression, args.remat, dtype,
-                                conv_backend=backend)
+      model = srhnet.SRHNet(max_disp=args.max_disp, aggregation=agg, regression=args.regression,
+                            remat=args.remat, dtype=dtype, conv_backend=backend)
       variables = common.init_variables(model)
       for mode in args.modes.split(","):
         for height, width in (sizes if mode == "eval" else train_sizes):
@@ -159,8 +160,7 @@ def main():
             row["gflops"] = flops / wall / 1e9
             row["fraction_of_matmul"] = flops / wall / rates[dtype]
           if mode == "eval" and dtype != "float32":
-            reference = common.make_model(agg, args.max_disp, args.regression, args.remat,
-                                          conv_backend=backend)
+            reference = model.clone(dtype="float32")
             d32 = jax.jit(common.eval_fn(reference))(*fargs)
             d16 = compiled(*fargs)
             row["mean_abs_diff_vs_float32_px"] = float(np.mean(np.abs(d32 - d16)))

@@ -76,9 +76,10 @@ def ours_worker(config):
   import resource
   import jax
   from benchmarks import common
-  model = common.make_model("srh", config["max_disp"], "streaming", "step",
-                            remat_features=config["remat_features"] and config["mode"] == "train",
-                            conv_backend=config["conv_backend"])
+  from srh_jax.models import srhnet
+  model = srhnet.SRHNet(max_disp=config["max_disp"], regression="streaming", remat="step",
+                        remat_features=config["remat_features"] and config["mode"] == "train",
+                        conv_backend=config["conv_backend"])
   variables = common.init_variables(model)
   fn, args = common.pass_args(model, config["mode"], 1, config["height"], config["width"],
                               variables)

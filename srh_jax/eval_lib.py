@@ -10,11 +10,11 @@ its top-level numbers are (config.eval_aggregate).
 """
 
 import csv
+import dataclasses
 import json
 import os
 
 from absl import logging
-import jax.numpy as jnp
 import numpy as np
 import tqdm
 
@@ -24,20 +24,30 @@ from srh_jax import metrics
 from srh_jax import visualize
 from srh_jax.data import datasets
 from srh_jax.data import io
+from srh_jax.models import srhnet
 
 AGGREGATES = ("pooled", "mean_over_images")
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+# config.model holds exactly these: `SRHNet(max_disp=config.max_disp, **config.model)`.
+_MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(srhnet.SRHNet)
+                      if f.name not in ("max_disp", "parent", "name"))
 
 
-def model_options(config):
-  """The `SRHNet` fields of config.model (all but max_disp), as `predict` takes them."""
-  if config.model.dtype not in DTYPES:
-    raise ValueError(f"config.model.dtype must be one of {tuple(DTYPES)}, got "
-                     f"{config.model.dtype!r}")
-  return {"aggregation": config.model.aggregation, "remat": config.model.remat,
-          "remat_features": bool(config.model.remat_features),
-          "regression": config.model.regression, "dtype": DTYPES[config.model.dtype],
-          "conv_backend": config.model.conv_backend}
+def check_model_config(config):
+  """Raises ValueError naming the config field unless `SRHNet(max_disp=config.max_disp,
+  **config.model)` and the test-time range `eval_max_disp(config)` can run."""
+  srhnet.check_max_disp(config.max_disp, "config.max_disp")
+  if config.eval_max_disp > 0:
+    srhnet.check_max_disp(config.eval_max_disp, "config.eval_max_disp")
+  unknown = sorted(set(config.model) - set(_MODEL_FIELDS))
+  if unknown:
+    raise ValueError(f"config.model has unknown fields {unknown}: it holds SRHNet's fields "
+                     f"{_MODEL_FIELDS} (max_disp is config.max_disp)")
+  srhnet.SRHNet(**config.model).check_fields("config.model")
+
+
+def eval_max_disp(config):
+  """The disparity range at test time: config.eval_max_disp, or config.max_disp if not > 0."""
+  return config.eval_max_disp if config.eval_max_disp > 0 else config.max_disp
 
 
 def image_indices(num_available, num_images):
@@ -54,7 +64,7 @@ def evaluate(variables, dataset, *, model_options, max_disp, num_images=-1, on_p
   Args:
     variables: model variables ({"params", "batch_stats"}).
     dataset: sequence of samples ("left", "right", "disparity", "valid", optional "nocc", "name").
-    model_options: `SRHNet` fields other than max_disp (aggregation, regression, dtype, ...).
+    model_options: `SRHNet` fields other than max_disp (a config's `model` section).
     max_disp: disparity range at test time; also the metrics' gt < max_disp mask.
     num_images: how many images (evenly spaced over the split); -1 for all.
     on_prediction: optional callback(position, sample, prediction (H, W) float32).
@@ -145,10 +155,8 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
   Returns:
     the metrics.json dict.
   """
-  options = model_options(config)
-  max_disp = config.eval_max_disp if config.eval_max_disp > 0 else config.max_disp
-  if max_disp % 4:
-    raise ValueError(f"config.eval_max_disp must be a multiple of 4, got {max_disp}")
+  check_model_config(config)
+  max_disp = eval_max_disp(config)
   variables, step = checkpoints.load_variables(checkpoint)
   dataset = datasets.build(config.data, config.eval_split)
   os.makedirs(output_dir, exist_ok=True)
@@ -164,7 +172,7 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
 
   logging.info("Evaluating %s (step %d) on %s/%s, max_disp %d", checkpoint, step, config.data.name,
                config.eval_split, max_disp)
-  accumulator = evaluate(variables, dataset, model_options=options, max_disp=max_disp,
+  accumulator = evaluate(variables, dataset, model_options=dict(config.model), max_disp=max_disp,
                          num_images=num_images, on_prediction=save if save_predictions else None,
                          progress=progress)
   summary = summarize(accumulator, dataset=config.data.name, split=config.eval_split,

@@ -56,17 +56,13 @@ class TrainState:
 
 def check_config(config):
   """Raises ValueError, naming the config field, for settings the training cannot run with."""
-  if config.model.aggregation not in NUM_HEADS:
-    raise ValueError(f"config.model.aggregation must be one of {tuple(NUM_HEADS)}, got "
-                     f"{config.model.aggregation!r}")
+  eval_lib.check_model_config(config)
   heads = NUM_HEADS[config.model.aggregation]
   if len(config.loss_weights) != heads:
     raise ValueError(f"config.loss_weights = {tuple(config.loss_weights)} has "
                      f"{len(config.loss_weights)} entries but aggregation "
                      f"{config.model.aggregation!r} has {heads} heads; give one weight per head "
                      "(e.g. (0.4, 1.2) for srh, (1.0,) for stacked_gru, (0.5, 0.7, 1.0) for cnn3d)")
-  if config.max_disp <= 0 or config.max_disp % 4:
-    raise ValueError(f"config.max_disp must be a positive multiple of 4, got {config.max_disp}")
   if len(config.crop_size) != 2 or any(s % 16 or s < 256 for s in config.crop_size):
     raise ValueError(f"config.crop_size = {tuple(config.crop_size)} must be (height, width), "
                      "each a multiple of 16 and at least 256 (the model's smallest input)")
@@ -77,13 +73,9 @@ def check_config(config):
   for field in ("log_every_steps", "checkpoint_every_steps"):
     if config[field] <= 0:
       raise ValueError(f"config.{field} must be positive, got {config[field]}")
-  if config.eval_max_disp > 0 and config.eval_max_disp % 4:
-    raise ValueError(f"config.eval_max_disp must be a multiple of 4 (or -1), got "
-                     f"{config.eval_max_disp}")
   if config.eval_aggregate not in eval_lib.AGGREGATES:
     raise ValueError(f"config.eval_aggregate must be one of {eval_lib.AGGREGATES}, got "
                      f"{config.eval_aggregate!r}")
-  eval_lib.model_options(config)
 
 
 def num_train_steps(config, steps_per_epoch):
@@ -187,22 +179,10 @@ def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights):
   return new_state, metrics
 
 
-@dataclasses.dataclass(frozen=True)
-class _Setup:
-  """Everything the jitted functions depend on (hashable, so that they are built once)."""
-  max_disp: int
-  model_options: tuple
-  loss_weights: tuple
-  learning_rate: float
-  lr_drop_epochs: tuple
-  lr_drop_factor: float
-  adam_b1: float
-  adam_b2: float
-  grad_clip_norm: float
-  crop_size: tuple
-  steps_per_epoch: int
-  cpu_memory_scheduler: bool
-  mesh: jax.sharding.Mesh
+# Config fields that only steer the loop around the programs. Every other field, a new knob
+# included, is part of the programs' cache key: changing it builds them again.
+_LOOP_FIELDS = ("num_train_steps", "num_epochs", "log_every_steps", "eval_every_steps",
+                "checkpoint_every_steps", "keep_checkpoints", "progress_bar")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,21 +196,20 @@ class Programs:
 
 
 @functools.lru_cache(maxsize=8)
-def _build_programs(setup):
-  config = ml_collections.ConfigDict(
-      {k: getattr(setup, k) for k in ("learning_rate", "lr_drop_epochs", "lr_drop_factor",
-                                      "adam_b1", "adam_b2", "grad_clip_norm")})
-  schedule = create_learning_rate_schedule(config, setup.steps_per_epoch)
+def _build_programs(config_json, steps_per_epoch, mesh):
+  # Built from the key itself, so that nothing outside it can reach the programs.
+  config = ml_collections.ConfigDict(json.loads(config_json))
+  schedule = create_learning_rate_schedule(config, steps_per_epoch)
   tx = create_optimizer(config, schedule)
-  model = srhnet.SRHNet(max_disp=setup.max_disp, **dict(setup.model_options))
-  replicated = sharding.replicated(setup.mesh)
+  model = srhnet.SRHNet(max_disp=config.max_disp, **config.model)
+  replicated = sharding.replicated(mesh)
   init = jax.jit(functools.partial(create_train_state, model=model, tx=tx,
-                                   image_size=setup.crop_size), out_shardings=replicated)
+                                   image_size=tuple(config.crop_size)), out_shardings=replicated)
   step_fn = functools.partial(train_step, model=model, tx=tx, schedule=schedule,
-                              max_disp=setup.max_disp, loss_weights=setup.loss_weights)
-  platform = setup.mesh.devices.flat[0].platform
-  options = host_memory.scheduler_options(platform) if setup.cpu_memory_scheduler else None
-  step_fn = jax.jit(step_fn, in_shardings=(replicated, sharding.batch_sharding(setup.mesh)),
+                              max_disp=config.max_disp, loss_weights=tuple(config.loss_weights))
+  platform = mesh.devices.flat[0].platform
+  options = host_memory.scheduler_options(platform) if config.cpu_memory_scheduler else None
+  step_fn = jax.jit(step_fn, in_shardings=(replicated, sharding.batch_sharding(mesh)),
                     out_shardings=(replicated, replicated), donate_argnums=0,
                     compiler_options=options)
   return Programs(model=model, tx=tx, schedule=schedule, init=init, train_step=step_fn)
@@ -239,8 +218,9 @@ def _build_programs(setup):
 def make_programs(config, steps_per_epoch, mesh):
   """The model, optimizer, jitted init and jitted train step for a config on a mesh.
 
-  Built once per distinct setup and process, so that repeated `train_and_evaluate` calls
-  (resuming, tests, sweeps) reuse the compiled programs.
+  Cached per process on the config's JSON (all fields but the loop's `_LOOP_FIELDS`),
+  steps_per_epoch and mesh, so that repeated `train_and_evaluate` calls (resuming, tests,
+  sweeps) reuse the compiled programs and any other change of the config builds them again.
 
   Args:
     config: the training ConfigDict.
@@ -250,16 +230,9 @@ def make_programs(config, steps_per_epoch, mesh):
   Returns:
     Programs.
   """
-  return _build_programs(_Setup(
-      max_disp=int(config.max_disp),
-      model_options=tuple(sorted(eval_lib.model_options(config).items())),
-      loss_weights=tuple(float(w) for w in config.loss_weights),
-      learning_rate=float(config.learning_rate),
-      lr_drop_epochs=tuple(float(e) for e in config.lr_drop_epochs),
-      lr_drop_factor=float(config.lr_drop_factor), adam_b1=float(config.adam_b1),
-      adam_b2=float(config.adam_b2), grad_clip_norm=float(config.grad_clip_norm),
-      crop_size=tuple(int(c) for c in config.crop_size), steps_per_epoch=int(steps_per_epoch),
-      cpu_memory_scheduler=bool(config.cpu_memory_scheduler), mesh=mesh))
+  key = {k: v for k, v in json.loads(config.to_json_best_effort()).items()
+         if k not in _LOOP_FIELDS}
+  return _build_programs(json.dumps(key, sort_keys=True), int(steps_per_epoch), mesh)
 
 
 def _host_variables(state):
@@ -335,7 +308,7 @@ def _append_jsonl(path, record):
 
 def _evaluate(config, state, dataset, step, writer, workdir):
   """Evaluates on config.num_eval_images of the eval split; logs scalars and images."""
-  max_disp = config.eval_max_disp if config.eval_max_disp > 0 else config.max_disp
+  max_disp = eval_lib.eval_max_disp(config)
   logged = {}
 
   def keep_images(i, sample, prediction):
@@ -343,7 +316,7 @@ def _evaluate(config, state, dataset, step, writer, workdir):
       logged[i] = (sample, prediction)
 
   accumulator = eval_lib.evaluate(
-      _host_variables(state), dataset, model_options=eval_lib.model_options(config),
+      _host_variables(state), dataset, model_options=dict(config.model),
       max_disp=max_disp, num_images=config.num_eval_images, on_prediction=keep_images,
       progress=False)
   summary = eval_lib.summarize(accumulator, dataset=config.data.name, split=config.eval_split,

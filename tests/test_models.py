@@ -229,11 +229,23 @@ def test_streaming_model_equals_volume_model(srh_model):
     ({"max_disp": 30}, (1, 256, 256, 3), "multiple of 4"),
     ({"aggregation": "psm"}, (1, 256, 256, 3), "aggregation must be one of"),
     ({"remat": "full"}, (1, 256, 256, 3), "remat must be one of"),
+    ({"dtype": "float16"}, (1, 256, 256, 3), "dtype must be one of"),
 ])
 def test_bad_inputs_raise_value_errors(kwargs, shape, match):
   x = jnp.zeros(shape)
   with pytest.raises(ValueError, match=match):
     jax.eval_shape(srhnet.SRHNet(**kwargs).init, jax.random.key(0), x, x)
+
+
+def test_a_dtype_name_builds_the_program_of_its_jnp_type():
+  # Configs name dtypes as strings (config.model.dtype = "bfloat16").
+  x = jax.ShapeDtypeStruct((1, 256, 256, 3), jnp.float32)
+  texts = []
+  for dtype in ("bfloat16", jnp.bfloat16):
+    model = srhnet.SRHNet(max_disp=8, dtype=dtype, conv_backend="xla")
+    variables = jax.eval_shape(model.init, jax.random.key(0), x, x)
+    texts.append(jax.jit(model.apply).lower(variables, x, x).as_text())
+  assert texts[0] == texts[1] and "bf16" in texts[0]
 
 
 def test_left_right_shape_mismatch_is_an_error():

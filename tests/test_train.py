@@ -145,6 +145,39 @@ def test_bad_config_names_the_field(field, value, match):
     train_lib.check_config(config)
 
 
+def test_bad_model_section_names_the_field():
+  config = _tiny_config(num_samples=1)
+  config.model.dtype = "float16"
+  with pytest.raises(ValueError, match="config.model.dtype must be one of"):
+    train_lib.check_config(config)
+  config = _tiny_config(num_samples=1)
+  config.eval_max_disp = 18
+  with pytest.raises(ValueError, match="config.eval_max_disp must be a positive multiple of 4"):
+    train_lib.check_config(config)
+  config = _tiny_config(num_samples=1)
+  with config.unlocked():
+    config.model.max_disp = 64
+  with pytest.raises(ValueError, match=r"config.model has unknown fields \['max_disp'\]"):
+    train_lib.check_config(config)
+
+
+def test_programs_are_rebuilt_for_any_field_but_the_loop_s():
+  # jax.jit compiles lazily: building Programs compiles nothing.
+  mesh = train_lib.sharding.make_mesh()
+  config = _tiny_config(num_samples=1)
+  programs = train_lib.make_programs(config, 10, mesh)
+  loop = config.copy_and_resolve_references()
+  loop.num_train_steps, loop.log_every_steps = 99, 7
+  assert train_lib.make_programs(loop, 10, mesh) is programs
+  assert train_lib.make_programs(config, 11, mesh) is not programs
+  for edit in (lambda c: setattr(c, "adam_b2", 0.99), lambda c: setattr(c.model, "remat", "none"),
+               lambda c: c.update({"new_knob": 1})):
+    changed = config.copy_and_resolve_references()
+    with changed.unlocked():
+      edit(changed)
+    assert train_lib.make_programs(changed, 10, mesh) is not programs
+
+
 def test_missing_dataset_root_names_the_config_field(tmp_path):
   config = _tiny_config(num_samples=1)
   config.data.name = "kitti2015"

@@ -1,5 +1,6 @@
 """SRH-Net: features -> cost maps swept by a recurrent hourglass -> soft-argmin regression.
 
+  model = SRHNet(max_disp=config.max_disp, **config.model)   # the config's model section
   variables = SRHNet().init(key, left, right)
   disparity = SRHNet().apply(variables, left, right)                     # (B, H, W)
   (d1, d2), updates = SRHNet().apply(variables, left, right, train=True,
@@ -21,12 +22,19 @@ from srh_jax.models import regression
 from srh_jax.ops import conv
 
 AGGREGATIONS = ("srh", "stacked_gru", "cnn3d")
+DTYPES = ("float32", "bfloat16")
 
 
-def check_inputs(left_shape, right_shape, max_disp):
-  """Raises ValueError unless the model can run on images of these shapes."""
+def check_max_disp(max_disp, name="max_disp"):
+  """Raises ValueError, naming `name` (e.g. "config.max_disp"), unless max_disp is a positive
+  multiple of 4: the cost maps are at 1/4 scale."""
   if max_disp <= 0 or max_disp % 4:
-    raise ValueError(f"max_disp must be a positive multiple of 4, got {max_disp}")
+    raise ValueError(f"{name} must be a positive multiple of 4 (the cost maps are at 1/4 "
+                     f"scale), got {max_disp}; try {max(4, round(max_disp / 4) * 4)}")
+
+
+def check_inputs(left_shape, right_shape):
+  """Raises ValueError unless the model can run on images of these shapes."""
   if tuple(left_shape) != tuple(right_shape):
     raise ValueError(f"left and right images differ in shape: {tuple(left_shape)} vs "
                      f"{tuple(right_shape)}")
@@ -50,7 +58,8 @@ class SRHNet(nn.Module):
   remat_features: rematerialise the feature extractor's blocks in the backward pass
     (training keeps their inputs only; one more forward of the features).
   regression: "volume" (the release) or "streaming" (same result, O(H * W) memory).
-  dtype: compute dtype of the features and the aggregation; regression runs in float32.
+  dtype: compute dtype of the features and the aggregation, "float32" or "bfloat16" (a name
+    or the jnp type); regression runs in float32.
   conv_backend: "auto", "xla" or "onednn": where the 2-D convolutions and their gradients
     run (`srh_jax.ops.conv.conv_backend`); "auto" takes oneDNN on a single CPU device where its
     library builds (`srh_jax.kernels.onednn`), XLA elsewhere. The same function either way.
@@ -63,16 +72,29 @@ class SRHNet(nn.Module):
   dtype: Any = jnp.float32
   conv_backend: str = "auto"
 
-  def setup(self):
+  def check_fields(self, where="SRHNet"):
+    """Raises ValueError naming `where`.field (e.g. "config.model.remat") for a field other
+    than max_disp (`check_max_disp`) that the model cannot run with; called by `setup` and by
+    the config checks before any tracing."""
+    try:
+      dtype = jnp.dtype(self.dtype).name
+    except TypeError:
+      dtype = self.dtype
     for field, value, allowed in (("aggregation", self.aggregation, AGGREGATIONS),
                                   ("remat", self.remat, aggregation.REMAT_MODES),
                                   ("regression", self.regression, regression.MODES),
+                                  ("dtype", dtype, DTYPES),
                                   ("conv_backend", self.conv_backend, conv.CONV_BACKENDS)):
       if value not in allowed:
-        raise ValueError(f"SRHNet.{field} must be one of {allowed}, got {value!r}")
-    self.feature = features.FeatureExtractor(dtype=self.dtype, remat=self.remat_features)
+        raise ValueError(f"{where}.{field} must be one of {allowed}, got {value!r}")
+
+  def setup(self):
+    self.check_fields()
+    check_max_disp(self.max_disp, "SRHNet.max_disp")
+    self._dtype = jnp.dtype(self.dtype)
+    self.feature = features.FeatureExtractor(dtype=self._dtype, remat=self.remat_features)
     self.aggregator = {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep,
-                       "cnn3d": aggregation.Hourglass3D}[self.aggregation](self.dtype)
+                       "cnn3d": aggregation.Hourglass3D}[self.aggregation](self._dtype)
 
   def __call__(self, left, right, train=False):
     """Args:
@@ -87,14 +109,14 @@ class SRHNet(nn.Module):
       return self._disparities(left, right, train)
 
   def _disparities(self, left, right, train):
-    check_inputs(left.shape, right.shape, self.max_disp)
+    check_inputs(left.shape, right.shape)
     b, h, w, _ = left.shape
     if train:
       # As in the release, each view gets its own BatchNorm statistics (and update).
-      f_left = self.feature(left.astype(self.dtype), True)
-      f_right = self.feature(right.astype(self.dtype), True)
+      f_left = self.feature(left.astype(self._dtype), True)
+      f_right = self.feature(right.astype(self._dtype), True)
     else:
-      feats = self.feature(jnp.concatenate([left, right], 0).astype(self.dtype), False)
+      feats = self.feature(jnp.concatenate([left, right], 0).astype(self._dtype), False)
       f_left, f_right = feats[:b], feats[b:]
     num_steps = self.max_disp // 4 + 1
     if self.aggregation == "cnn3d":

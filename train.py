@@ -4,8 +4,11 @@
   python train.py --config=configs/sceneflow.py --workdir=runs/sceneflow \
       --config.data.root=/data/SceneFlow
 
-Running again on the same workdir resumes from its latest checkpoint.
+Running again on the same workdir resumes from its latest checkpoint. SIGINT or SIGTERM saves
+a checkpoint and exits with 128 + the signal's number (130, 143), not 0.
 """
+
+import sys
 
 from absl import app
 from absl import flags
@@ -24,7 +27,11 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   logging.info("JAX devices: %s", jax.devices())
-  train_lib.train_and_evaluate(flags.FLAGS.config, _WORKDIR.value)
+  try:
+    train_lib.train_and_evaluate(flags.FLAGS.config, _WORKDIR.value)
+  except train_lib.Interrupted as e:
+    logging.warning("%s", e)
+    sys.exit(e.exit_code)
 
 
 if __name__ == "__main__":

@@ -6,11 +6,14 @@ The batch is sharded over a mesh of all devices and the state replicated (srh_ja
 so BatchNorm statistics and gradients span the global batch. The workdir receives:
   checkpoints/       orbax checkpoints (train state, config, data iterator state); a run started
                      on a workdir that has one resumes from the latest, exactly.
-  metrics.jsonl      one JSON object per logged step (means over the steps since the last log).
+  metrics.jsonl      one strict JSON object per logged step (means over the steps since the last
+                     log; non-finite values as null), appended; see srh_jax/run_log.py.
   eval_metrics.jsonl one JSON object per evaluation.
   tensorboard/       event files: training scalars, evaluation scalars, disparity and error images.
-SIGINT or SIGTERM saves a checkpoint after the current step and returns; a second SIGINT aborts.
-A non-finite loss or gradient stops the run with FloatingPointError, saving nothing more.
+SIGINT or SIGTERM saves a checkpoint after the current step and raises `Interrupted` (train.py
+exits with 128 + the signal's number); a second SIGINT aborts. A non-finite loss, gradient,
+parameter or BatchNorm statistic stops the run with FloatingPointError, saving nothing more: a
+checkpoint is written only when the state in it is finite.
 """
 
 import dataclasses
@@ -36,6 +39,7 @@ from srh_jax import checkpoints
 from srh_jax import eval_lib
 from srh_jax import host_memory
 from srh_jax import losses
+from srh_jax import run_log
 from srh_jax import sharding
 from srh_jax import visualize
 from srh_jax.data import datasets
@@ -281,29 +285,48 @@ class _StopRequest:
       signal.signal(sig, handler)
 
 
-def _check_finite(history, step, directory, last_saved):
-  """Raises FloatingPointError if a step in `history` (metrics up to `step`) was not finite."""
+class Interrupted(Exception):
+  """SIGINT or SIGTERM stopped the run after its checkpoint of `step` was saved.
+
+  Attributes:
+    signum: the signal's number; the process should exit with `exit_code` = 128 + signum, as a
+      shell reports a process that the signal ended, so that a scheduler can tell the run from
+      a finished one.
+    step: the step saved.
+    state: the TrainState at that step.
+  """
+
+  def __init__(self, signum, step, state, directory):
+    super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint saved "
+                     f"in {directory}; run again on the same workdir to resume")
+    self.signum, self.step, self.state = signum, step, state
+    self.exit_code = 128 + signum
+
+
+@jax.jit
+def _all_finite(tree):
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def _check_finite(history, state, step, directory, last_saved):
+  """Raises FloatingPointError unless the steps in `history` (metrics up to `step`) and `state`
+  (after `step`) are finite.
+
+  The loss and gradient are those before each update, so an update that overflows shows only in
+  the parameters; checking the state too keeps a non-finite one out of every checkpoint.
+  """
   finite = [bool(np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"])) for m in history]
-  if not all(finite):
-    raise FloatingPointError(
-        f"non-finite loss or gradient at step {step - len(history) + 1 + finite.index(False)}; "
-        f"stopping without saving. The last good checkpoint in {directory} (step {last_saved}) is "
-        "kept; lower config.learning_rate or set config.grad_clip_norm")
-
-
-def _truncate_jsonl(path, last_step):
-  """Drops records beyond `last_step` (logged after the checkpoint a resumed run starts from)."""
-  if not os.path.exists(path):
+  state_finite = bool(_all_finite((state.params, state.batch_stats)).addressable_data(0))
+  if all(finite) and not state_finite:
+    what, bad_step = "parameters or BatchNorm statistics after the update", step
+  elif not all(finite):
+    what, bad_step = "loss or gradient", step - len(history) + 1 + finite.index(False)
+  else:
     return
-  with open(path) as f:
-    records = [line for line in f if line.strip() and json.loads(line)["step"] <= last_step]
-  with open(path, "w") as f:
-    f.writelines(records)
-
-
-def _append_jsonl(path, record):
-  with open(path, "a") as f:
-    f.write(json.dumps(record) + "\n")
+  kept = ("no checkpoint has been saved; start again" if last_saved is None else
+          f"the last good checkpoint in {directory} (step {last_saved}) is kept; resume from it")
+  raise FloatingPointError(f"non-finite {what} at step {bad_step}; stopping without saving: "
+                           f"{kept} with a lower config.learning_rate or config.grad_clip_norm set")
 
 
 def _evaluate(config, state, dataset, step, writer, workdir):
@@ -323,7 +346,7 @@ def _evaluate(config, state, dataset, step, writer, workdir):
                                max_disp=max_disp, aggregate=config.eval_aggregate)
   if jax.process_index() == 0:
     scalars = {k: v for k, v in summary.items() if isinstance(v, float)}
-    _append_jsonl(os.path.join(workdir, "eval_metrics.jsonl"), {"step": step, **scalars})
+    run_log.append(os.path.join(workdir, "eval_metrics.jsonl"), {"step": step, **scalars})
     for name, value in scalars.items():
       writer.add_scalar(f"eval/{name}", value, step)
     for i, (sample, prediction) in sorted(logged.items()):
@@ -353,7 +376,8 @@ def train_and_evaluate(config, workdir):
 
   Raises:
     ValueError: a config field the training cannot run with (the message names it).
-    FloatingPointError: a non-finite loss or gradient (the last good checkpoint is kept).
+    FloatingPointError: a non-finite loss, gradient or state (the last good checkpoint is kept).
+    Interrupted: SIGINT or SIGTERM, after the checkpoint of the current step was saved.
   """
   check_config(config)
   sharding.initialize_distributed(config.distributed)
@@ -395,7 +419,7 @@ def train_and_evaluate(config, workdir):
   start_step = int(state.step)
   if is_chief:
     for name in ("metrics.jsonl", "eval_metrics.jsonl"):
-      _truncate_jsonl(os.path.join(workdir, name), start_step)
+      run_log.truncate(os.path.join(workdir, name), start_step)
   writer = tensorboardX.SummaryWriter(os.path.join(workdir, "tensorboard")) if is_chief else None
   logging.info("Training %s on %d devices, steps %d..%d (%d per epoch), global batch %d",
                config.model.aggregation, mesh.size, start_step, total_steps, steps_per_epoch,
@@ -431,13 +455,13 @@ def train_and_evaluate(config, workdir):
         if not (log_now or eval_now or save_now):
           continue
         history = jax.device_get(pending)
-        _check_finite(history, step, ckpt.directory, last_saved)
+        _check_finite(history, state, step, ckpt.directory, last_saved)
         if log_now:
           record = {"step": step}
           record.update({k: float(np.mean([m[k] for m in history])) for k in history[0]})
           record["steps_per_sec"] = len(history) / (time.time() - tick)
           if is_chief:
-            _append_jsonl(metrics_path, record)
+            run_log.append(metrics_path, record)
             for name, value in record.items():
               if name != "step":
                 writer.add_scalar(f"train/{name}", value, step)
@@ -452,13 +476,12 @@ def train_and_evaluate(config, workdir):
           tick = time.time()
       if stop.signal is not None and step != last_saved:
         # The signal came while the host waited for the last step.
-        _check_finite(jax.device_get(pending), step, ckpt.directory, last_saved)
+        _check_finite(jax.device_get(pending), state, step, ckpt.directory, last_saved)
         ckpt.save(step, state, config, iterator.get_state())
     finally:
       ckpt.close()
       if writer is not None:
         writer.close()
   if stop.signal is not None:
-    logging.warning("Stopped by %s at step %d; checkpoint saved in %s",
-                    signal.Signals(stop.signal).name, step, ckpt.directory)
+    raise Interrupted(stop.signal, step, state, ckpt.directory)
   return state

@@ -1,0 +1,145 @@
+"""Fault injection into the training loop: a diverging update, a torn log, SIGTERM, SIGKILL.
+
+A tiny synthetic config (256x256, batch 1, D = 16, no evaluation). In this process one setup
+is compiled at a normal learning rate and one at 1e39; the subprocesses (train.py, as a user
+runs it) share a persistent compilation cache, so the second of them does not compile again.
+"""
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from configs import synthetic
+from srh_jax import checkpoints
+from srh_jax import train_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The fields the subprocesses pass to train.py; the same config runs in this process.
+OVERRIDES = {"max_disp": 16, "data.synthetic_max_disp": 16, "data.synthetic_height": 256,
+             "data.synthetic_width": 256, "data.synthetic_length": 2, "crop_size": (256, 256),
+             "batch_size": 1, "learning_rate": 2e-3, "log_every_steps": 1,
+             "checkpoint_every_steps": 1, "num_eval_images": 0, "progress_bar": False}
+
+
+def _config(num_train_steps, **changes):
+  config = synthetic.get_config()
+  for key, value in {**OVERRIDES, "num_train_steps": num_train_steps, **changes}.items():
+    *parents, name = key.split(".")
+    node = config
+    for parent in parents:
+      node = node[parent]
+    node[name] = value
+  return config
+
+
+def _strict_records(workdir):
+  def refuse(constant):
+    raise ValueError(f"non-standard JSON constant {constant}")
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    return [json.loads(line, parse_constant=refuse) for line in f]
+
+
+def _all_finite(variables):
+  return all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(variables))
+
+
+def test_diverging_update_keeps_a_finite_checkpoint_and_a_torn_log_resumes(tmp_path, caplog):
+  workdir = str(tmp_path)
+  train_lib.train_and_evaluate(_config(1), workdir)
+  # At 1e39 the first update overflows the parameters while the loss and gradient computed
+  # before it are finite: step 2 must not be saved.
+  with pytest.raises(FloatingPointError, match=r"non-finite parameters or BatchNorm statistics "
+                     r"after the update at step 2; stopping without saving: .*\(step 1\) is kept"):
+    train_lib.train_and_evaluate(_config(3, learning_rate=1e39), workdir)
+  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"))
+  assert ckpt.latest_step() == 1
+  ckpt.close()
+  variables, step = checkpoints.load_variables(workdir)
+  assert step == 1 and _all_finite(variables)
+
+  # A crash during an append leaves a torn last line; the resumed run drops it and says so.
+  with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
+    f.write('{"step": 2, "loss": 0.')
+  with caplog.at_level(logging.WARNING):
+    state = train_lib.train_and_evaluate(_config(2), workdir)
+  assert "metrics.jsonl:2: dropped a torn last line" in caplog.text
+  assert int(state.step) == 2 and _all_finite((state.params, state.batch_stats))
+  records = _strict_records(workdir)
+  assert [r["step"] for r in records] == [1, 2]
+  assert all(np.isfinite(r["loss"]) for r in records)
+
+
+def _train_py(workdir, cache, log):
+  """train.py on the tiny config for many steps; its log (stderr) goes to the file `log`."""
+  overrides = {**OVERRIDES, "num_train_steps": 1000}
+  del overrides["crop_size"]  # synthetic.py's own, and a tuple flag would need quoting
+  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache,
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+  with open(log, "w") as stderr:
+    return subprocess.Popen(
+        [sys.executable, "train.py", "--config=configs/synthetic.py", f"--workdir={workdir}",
+         *(f"--config.{k}={v}" for k, v in overrides.items())],
+        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=stderr)
+
+
+def _tail(log):
+  with open(log) as f:
+    return f.read()[-3000:]
+
+
+def _wait_for(condition, process, log, timeout, what):
+  deadline = time.time() + timeout
+  while not condition():
+    if process.poll() is not None:
+      pytest.fail(f"train.py exited with {process.returncode} before {what}:\n{_tail(log)}")
+    if time.time() > deadline:
+      process.kill()
+      pytest.fail(f"timed out waiting for {what}")
+    time.sleep(0.002)
+
+
+def _logged_steps(workdir):
+  path = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.exists(path):
+    return 0
+  with open(path) as f:
+    return sum(1 for line in f if line.endswith("\n"))
+
+
+def test_sigterm_exits_143_after_saving_and_sigkill_during_a_save_resumes(tmp_path):
+  workdir, cache = str(tmp_path / "run"), str(tmp_path / "jax_cache")
+  ckpt_dir, log = os.path.join(workdir, "checkpoints"), str(tmp_path / "train.log")
+
+  process = _train_py(workdir, cache, log)
+  _wait_for(lambda: _logged_steps(workdir) >= 1, process, log, 600, "the first step")
+  process.send_signal(signal.SIGTERM)
+  process.wait(timeout=300)
+  assert process.returncode == 128 + signal.SIGTERM, _tail(log)
+  assert "stopped by SIGTERM at step" in _tail(log)
+  stopped = checkpoints.load_variables(workdir)[1]
+  assert stopped >= 1
+
+  # Resumed, then killed while orbax writes a checkpoint (its temporary folder exists).
+  process = _train_py(workdir, cache, log)
+  def saving():
+    names = os.listdir(ckpt_dir) if os.path.isdir(ckpt_dir) else []
+    return any(".orbax-checkpoint-tmp" in n and int(n.split(".")[0]) > stopped for n in names)
+  _wait_for(saving, process, log, 600, "a checkpoint save")
+  process.kill()
+  process.wait()
+  complete = [int(n) for n in os.listdir(ckpt_dir) if n.isdigit()]
+  assert any(".orbax-checkpoint-tmp" in n for n in os.listdir(ckpt_dir))
+
+  # The newest complete checkpoint is the one a resumed run starts from.
+  newest = max(complete)
+  state = train_lib.train_and_evaluate(_config(newest + 1), workdir)
+  assert int(state.step) == newest + 1 and _all_finite((state.params, state.batch_stats))
+  assert [r["step"] for r in _strict_records(workdir)] == list(range(1, newest + 2))

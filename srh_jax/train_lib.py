@@ -77,6 +77,9 @@ def check_config(config):
   for field in ("log_every_steps", "checkpoint_every_steps"):
     if config[field] <= 0:
       raise ValueError(f"config.{field} must be positive, got {config[field]}")
+  if config.init_checkpoint and not os.path.exists(os.path.expanduser(config.init_checkpoint)):
+    raise FileNotFoundError(f"config.init_checkpoint = {config.init_checkpoint!r} does not exist; "
+                            "give a training workdir, a variables checkpoint or a .pth file")
   if config.eval_aggregate not in eval_lib.AGGREGATES:
     raise ValueError(f"config.eval_aggregate must be one of {eval_lib.AGGREGATES}, got "
                      f"{config.eval_aggregate!r}")
@@ -247,15 +250,16 @@ def _host_variables(state):
 
 
 def _init_from_checkpoint(state, path, mesh):
-  """Replaces the state's params and batch_stats by those of checkpoint `path` (fine-tuning)."""
-  variables, step = checkpoints.load_variables(path)
+  """Replaces the state's params and batch_stats by those of checkpoint `path` (fine-tuning):
+  any format of `checkpoints.load_variables` (a training run, converted release weights, a .pth)."""
+  variables, _ = checkpoints.load_variables(path)
   for key in ("params", "batch_stats"):
     expected, found = jax.tree.structure(getattr(state, key)), jax.tree.structure(variables[key])
     if expected != found:
       raise ValueError(f"config.init_checkpoint = {path!r} holds {key} of another model than "
                        "config.model describes (check config.model.aggregation)")
   variables = jax.device_put(variables, sharding.replicated(mesh))
-  logging.info("Initialised params and batch_stats from %s (step %d)", path, step)
+  logging.info("Initialised params and batch_stats from %s", path)
   return state.replace(params=variables["params"], batch_stats=variables["batch_stats"])
 
 

@@ -180,6 +180,10 @@ def test_photographs_load_as_float32_once():
   assert image.dtype == np.float32 and image.ndim == 3 and image.shape[-1] == 3
   assert 0 <= image.min() and image.max() <= 255 and image.max() > 200
   assert textures.photo("astronaut") is image
+  # A pyramid level is the low-passed half-size image: its mean colour is the original's.
+  half = textures.photo("astronaut", 1)
+  assert half.shape == ((image.shape[0] + 1) // 2, (image.shape[1] + 1) // 2, 3)
+  np.testing.assert_allclose(half.mean(axis=(0, 1)), image.mean(axis=(0, 1)), atol=1.0)
   with pytest.raises(ValueError, match="unknown photograph 'nope'"):
     textures.photo("nope")
 

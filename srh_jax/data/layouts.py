@@ -328,8 +328,7 @@ def random_layers(rng, layout, height, width, max_disp, integer):
   low, high = MARGIN, layout.background_max * max_disp
   full = np.ones((height, canvas_width), bool)
   if integer:
-    background = np.full(full.shape, float(rng.integers(int(np.ceil(low)), int(high) + 1)),
-                         np.float32)
+    background = np.full(full.shape, float(rng.integers(0, int(high) + 1)), np.float32)
   else:
     xs = np.arange(canvas_width, dtype=np.float64)[None, :]
     ys = np.arange(height, dtype=np.float64)[:, None]

@@ -76,7 +76,7 @@ def _view(rng, image, exposure, noise_std):
   table = 255.0 * np.clip(levels * gain[None, :], 0, 1)**gamma
   image = cv2.LUT(to_uint8(image), np.round(table).astype(np.uint8)[:, None, :])
   if rng.random() < 0.4:
-    image = cv2.GaussianBlur(image, (0, 0), rng.uniform(0.3, 1.5))
+    image = cv2.GaussianBlur(image, (0, 0), rng.uniform(0.3, 1.2))
   read = noise_std * np.exp(rng.normal(0, 0.4))
   shot = rng.uniform(0, 0.15)
   if read > 0 or shot > 0:

@@ -34,6 +34,8 @@ from srh_jax.data import photometry
 from srh_jax.data import textures
 
 STYLES = ("train", "out_of_style")
+# Pyramid levels blended on the ground plane (up to 2^(levels - 1) texels per pixel).
+_GROUND_LEVELS = 4
 
 
 def _layer_texture(rng, style, layer):
@@ -52,10 +54,21 @@ def _layer_texture(rng, style, layer):
   to_texture = np.array([[a * depth, u0, -a * depth * xc - u0 * layer.horizon],
                          [0.0, v0, b * depth**2 - v0 * layer.horizon], [0.0, 1.0, -layer.horizon]])
   shift = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
-  return cv2.warpPerspective(flat,
-                             to_texture @ shift, (width, height),
-                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                             borderMode=cv2.BORDER_REFLECT_101)
+  # Towards the horizon each pixel covers more texels: blend pyramid levels by the row's
+  # minification (texels per pixel, the larger of the two axes), as a lens would integrate.
+  distance = np.maximum(np.arange(y0, y1) - layer.horizon, 1e-3)
+  minification = np.maximum(a * depth / distance, b * depth**2 / distance**2)
+  level = np.clip(np.log2(np.maximum(minification, 1.0)), 0, _GROUND_LEVELS - 1)
+  texture = np.zeros((height, width, 3), np.float32)
+  for k in range(_GROUND_LEVELS):
+    weight = np.maximum(1 - np.abs(level - k), 0).astype(np.float32)
+    if weight.any():
+      scale = np.diag([0.5**k, 0.5**k, 1.0])
+      texture += weight[:, None, None] * cv2.warpPerspective(
+          flat, scale @ to_texture @ shift, (width, height),
+          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT_101)
+    flat = cv2.pyrDown(flat)
+  return texture
 
 
 def _shade(rng, texture, disparity):

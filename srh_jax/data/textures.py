@@ -101,17 +101,21 @@ def _load_photo_uint8(name):
 
 
 @functools.lru_cache(maxsize=None)
-def photo(name):
-  """A bundled photograph, loaded once per process.
+def photo(name, level=0):
+  """A bundled photograph, loaded once per process, or a level of its image pyramid.
 
   Args:
     name: a key of PHOTOS.
+    level: pyramid level; each halves the size (cv2.pyrDown, low-pass filtered first).
 
   Returns:
-    float32 (H, W, 3) RGB in [0, 255] (grey photographs repeated over the channels).
+    float32 (H / 2^level, W / 2^level, 3) RGB in [0, 255] (grey photographs repeated over the
+    channels).
   """
   if name not in PHOTOS:
     raise ValueError(f"textures.photo: unknown photograph {name!r}; expected one of {list(PHOTOS)}")
+  if level > 0:
+    return cv2.pyrDown(photo(name, level - 1))
   return _load_photo_uint8(name).astype(np.float32)
 
 
@@ -135,9 +139,13 @@ def _noise_bank():
   return np.stack(bank).astype(np.float32)
 
 
-def _similarity(rng, scale_range, origin):
-  """(2, 3) map from output pixels to source pixels: random scale, rotation and flip."""
-  scale = np.exp(rng.uniform(*np.log(scale_range)))
+def _log_uniform(rng, low, high):
+  return float(np.exp(rng.uniform(np.log(low), np.log(high))))
+
+
+def _similarity(rng, scale, origin):
+  """(2, 3) map from output pixels to source pixels: scale (output pixels per source pixel),
+  random rotation and flip."""
   angle = rng.uniform(0, 2 * np.pi) if rng.random() < 0.7 else rng.normal(0, 0.1)
   cos, sin = np.cos(angle) / scale, np.sin(angle) / scale
   flip = -1.0 if rng.random() < 0.5 else 1.0
@@ -189,8 +197,8 @@ def _shade(rng, texture, amount):
 def _noise_texture_unit(rng, height, width):
   bank = _noise_bank()
   origin = rng.uniform(0, _BANK_TEXTURE, 2)
-  return _warp(bank[rng.integers(_BANK_SIZE)], _similarity(rng, (1.0, 5.0), origin), height,
-               width, cv2.BORDER_WRAP)
+  return _warp(bank[rng.integers(_BANK_SIZE)], _similarity(rng, _log_uniform(rng, 1.0, 5.0),
+                                                           origin), height, width, cv2.BORDER_WRAP)
 
 
 def _procedural(rng, family, height, width):
@@ -254,9 +262,12 @@ def random_texture(rng, style, height, width):
   """
   if rng.random() < style.photo_probability:
     name = style.photos[rng.integers(len(style.photos))]
-    source = photo(name)
+    scale = _log_uniform(rng, 0.25, 2.0)
+    # Minified from a pyramid level, as a camera integrates over each pixel (no aliasing).
+    level = int(np.clip(np.floor(-np.log2(scale)), 0, 2))
+    source = photo(name, level)
     origin = rng.uniform(0, source.shape[1]), rng.uniform(0, source.shape[0])
-    texture = _warp(source, _similarity(rng, (0.25, 2.0), origin), height, width,
+    texture = _warp(source, _similarity(rng, scale * 2**level, origin), height, width,
                     cv2.BORDER_REFLECT_101)
     return _recolour(rng, texture), name
   names, weights = zip(*style.families)

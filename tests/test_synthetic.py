@@ -102,6 +102,8 @@ def test_the_two_views_agree_on_the_disparity_of_curved_surfaces():
     scene = synthetic.render(np.random.default_rng(index), curved, textures.STYLES["train"],
                              height, width, max_disp, integer=False)
     disparity, right_disparity = scene["disparity"], scene["disparity_right"]
+    # The background covers every pixel of both views (no hole in either z-buffer).
+    assert (scene["layer_left"] >= 0).all() and (scene["layer_right"] >= 0).all()
     x_right = np.arange(width)[None, :] - disparity
     rows = np.arange(height)[:, None]
     floor = np.floor(x_right).astype(int)

@@ -181,14 +181,15 @@ def _colours(rng, count):
 
 
 def _grid(height, width, rng):
-  """Rotated, scaled coordinates (u, v), each (H, W) float32, with a random period scale."""
+  """Pixel coordinates (u, v) rotated by a random angle (often axis-aligned), each (H, W)
+  float32."""
   angle = rng.uniform(0, np.pi) if rng.random() < 0.6 else rng.choice([0, np.pi / 2])
   ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
   cos, sin = np.float32(np.cos(angle)), np.float32(np.sin(angle))
   return cos * xs + sin * ys, -sin * xs + cos * ys
 
 
-def _shade(rng, texture, amount):
+def _with_grain(rng, texture, amount):
   """Adds a little 1/f noise so that 'textureless' is weakly textured, as real paint is."""
   noise = _noise_texture_unit(rng, texture.shape[0], texture.shape[1])
   return texture + np.float32(amount) * noise
@@ -215,10 +216,12 @@ def _procedural(rng, family, height, width):
   if family in ("gradient", "flat"):
     colours = _colours(rng, 2)
     if family == "flat":
-      return _shade(rng, np.broadcast_to(colours[0], (height, width, 3)), rng.uniform(0.3, 2.0))
+      flat = np.broadcast_to(colours[0], (height, width, 3))
+      return _with_grain(rng, flat, rng.uniform(0.3, 2.0))
     u, _ = _grid(height, width, rng)
     t = (u - u.min()) / max(float(u.max() - u.min()), 1.0)
-    return _shade(rng, colours[0] + t[..., None] * (colours[1] - colours[0]), rng.uniform(0.3, 2))
+    ramp = colours[0] + t[..., None] * (colours[1] - colours[0])
+    return _with_grain(rng, ramp, rng.uniform(0.3, 2.0))
   colours = _colours(rng, 2)
   u, v = _grid(height, width, rng)
   period = np.float32(np.exp(rng.uniform(np.log(3.0), np.log(40.0))))
@@ -241,11 +244,11 @@ def _procedural(rng, family, height, width):
     cells = _colours(rng, 64)[rng.integers(64, size=(rows, cols))]
     size = (int(np.ceil(cols * period)), int(np.ceil(rows * period)))
     mosaic = cv2.resize(cells, size, interpolation=cv2.INTER_NEAREST)
-    return _shade(rng, mosaic[:height, :width], rng.uniform(1, 6))
+    return _with_grain(rng, mosaic[:height, :width], rng.uniform(1, 6))
   else:
     raise ValueError(f"textures: unknown procedural family {family!r}; expected one of {FAMILIES}")
   t = np.asarray(t, np.float32)[..., None]
-  return _shade(rng, colours[0] + t * (colours[1] - colours[0]), rng.uniform(0.5, 4.0))
+  return _with_grain(rng, colours[0] + t * (colours[1] - colours[0]), rng.uniform(0.5, 4.0))
 
 
 def random_texture(rng, style, height, width):

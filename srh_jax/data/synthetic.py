@@ -225,7 +225,8 @@ def generate(seed,
   Returns:
     dict with "left", "right": uint8 (H, W, 3); "disparity": float32 (H, W) left-view disparity in
     [0, max_disp); "valid": bool (H, W), all True; "nocc": bool (H, W), True where the left
-    pixel is seen in the right view (inside the frame and not covered by a nearer surface);
+    pixel is seen in the right view (x - d inside the frame, and the right pixel nearest to it
+    shows the same surface, not a nearer one);
     "name": str.
   """
   if height <= 0 or width <= 0:
@@ -241,12 +242,11 @@ def generate(seed,
   scene = render(rng, layouts.LAYOUTS[style], textures.STYLES[style], height, width, max_disp,
                  integer_disparity)
   disparity, left_ids, right_ids = scene["disparity"], scene["layer_left"], scene["layer_right"]
-  # A left pixel is seen in the right view if both right pixels around x - d show its surface.
+  # A left pixel is seen in the right view if the right pixel nearest to x - d shows its surface
+  # (nearest rather than both neighbours, so that 1-2 px poles and wires are not all occluded).
   x_right = np.arange(width, dtype=np.float32)[None, :] - disparity
-  rows = np.arange(height)[:, None]
-  floor = np.clip(np.floor(x_right).astype(np.int64), 0, width - 1)
-  ceil = np.clip(np.ceil(x_right).astype(np.int64), 0, width - 1)
-  nocc = (x_right >= 0) & (right_ids[rows, floor] == left_ids) & (right_ids[rows, ceil] == left_ids)
+  nearest = np.clip(np.rint(x_right).astype(np.int64), 0, width - 1)
+  nocc = (x_right >= 0) & (right_ids[np.arange(height)[:, None], nearest] == left_ids)
   if photometry_effects:
     left, right = photometry.degrade(rng, scene["left"], scene["right"], noise_std)
   else:

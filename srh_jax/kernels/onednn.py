@@ -12,8 +12,14 @@ backend is "onednn", and `conv.conv_transpose` runs transposed convolutions as b
 Building needs a C++17 compiler (`$CXX`, default `c++`) and oneDNN's headers and library:
 Debian/Ubuntu `apt-get install libdnnl-dev`, or `ONEDNN_ROOT` set to a prefix holding
 include/ and lib/. The library is compiled once per source, jaxlib and compiler command into
-`$SRH_JAX_CACHE` (default ~/.cache/srh_jax) and loaded from there afterwards. Build it ahead
-of use (CI and installs do; otherwise the first "auto" or "onednn" convolution traced builds it):
+`$SRH_JAX_CACHE` (default ~/.cache/srh_jax) and loaded from there afterwards. Loading a library
+runs its code, so the cache is trusted only as far as it is private: the folder is created with
+mode 0700 and must be owned by the user and writable by no one else (else the backend is
+unavailable and says why), and a library is loaded only when it is the user's, writable by no one
+else, and its SHA-256 equals the one recorded beside it (`.sha256`) when it was built; anything
+else there is built again. A library without the expected symbols makes the backend unavailable
+(the "auto" backend falls back to XLA's convolutions with a warning). Build it ahead of use (CI
+and installs do; otherwise the first "auto" or "onednn" convolution traced builds it):
 
   python -m srh_jax.kernels.onednn --build    # prints the library's path, or why it failed
 """
@@ -24,6 +30,7 @@ import functools
 import hashlib
 import os
 import pathlib
+import stat
 import subprocess
 import sys
 import tempfile
@@ -51,9 +58,37 @@ def _command(out):
           str(_SOURCE), "-o", str(out), "-ldnnl"]
 
 
+def _private_folder(folder):
+  """Creates `folder` (mode 0700) if missing; raises OSError unless only the user can write it."""
+  folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+  info = os.lstat(folder)
+  if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid() or info.st_mode & 0o022:
+    raise OSError(f"the library cache {folder} ($SRH_JAX_CACHE) must be a folder owned by you "
+                  f"(uid {os.getuid()}) that no one else can write; it is "
+                  f"{stat.filemode(info.st_mode)}, owned by uid {info.st_uid}: `chmod 700 "
+                  f"{folder}`, or set $SRH_JAX_CACHE to another folder")
+
+
+def _sha256(path):
+  return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _intact(path):
+  """Whether `path` is a library this user built: a regular file of theirs that no one else
+  can write, whose SHA-256 equals the one recorded when it was built."""
+  digest = path.with_suffix(".sha256")
+  try:
+    info = os.lstat(path)
+    recorded = digest.read_text().strip()
+  except OSError:
+    return False
+  return (stat.S_ISREG(info.st_mode) and info.st_uid == os.getuid() and
+          not info.st_mode & 0o022 and recorded == _sha256(path))
+
+
 def _build(path):
-  """Compiles `onednn_conv.cc` into the shared library `path` (atomically)."""
-  path.parent.mkdir(parents=True, exist_ok=True)
+  """Compiles `onednn_conv.cc` into the shared library `path` and records its SHA-256 beside
+  it (each written atomically)."""
   with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
     out = pathlib.Path(tmp) / path.name
     cmd = _command(out)
@@ -65,7 +100,10 @@ def _build(path):
       raise OSError(f"building {_SOURCE.name} failed ({' '.join(_command(path))}):\n"
                     f"{result.stderr[-2000:]}\noneDNN's headers and library are needed: "
                     "`apt-get install libdnnl-dev`, or ONEDNN_ROOT=<prefix with include/, lib/>")
+    digest = pathlib.Path(tmp) / "digest"
+    digest.write_text(_sha256(out) + "\n")
     os.replace(out, path)
+    os.replace(digest, path.with_suffix(".sha256"))
 
 
 def library_path():
@@ -76,17 +114,32 @@ def library_path():
   return cache / f"srh_onednn_conv_{key.hexdigest()[:16]}.so"
 
 
-@functools.cache
-def _library():
-  """Builds (once per source, jaxlib and compiler command) and loads the library, registers
-  its FFI targets. Raises OSError when it cannot be built or loaded."""
+def _verified_path():
+  """The library's path in the private cache, built (again) unless what is there is intact."""
   path = library_path()
-  if not path.exists():
+  _private_folder(path.parent)
+  if not _intact(path):
     _build(path)
+  return path
+
+
+def _load(path):
+  """Loads the library at `path`; raises OSError when it cannot, or when a handler is missing."""
   try:
     library = ctypes.cdll.LoadLibrary(str(path))
   except OSError as e:
     raise OSError(f"loading {path} failed ({e}); delete it to build it again") from e
+  missing = [s for s in (*_TARGETS.values(), "SrhOnednnSupportsBf16") if not hasattr(library, s)]
+  if missing:
+    raise OSError(f"{path} lacks the symbols {missing}; delete it to build it again")
+  return library
+
+
+@functools.cache
+def _library():
+  """Builds (once per source, jaxlib and compiler command) and loads the library, registers
+  its FFI targets. Raises OSError when it cannot be built or loaded."""
+  library = _load(_verified_path())
   for target, symbol in _TARGETS.items():
     jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)),
                                 platform="cpu")

@@ -1,4 +1,4 @@
-"""Training of SRH-Net: `train_and_evaluate(config, workdir)` and the pure, jitted `train_step`.
+"""Training of SRH-Net: `train_and_evaluate(config, workdir)` around srh_jax/train_step.py.
 
   python train.py --config=configs/synthetic.py --workdir=/tmp/srh_synthetic
 
@@ -25,7 +25,6 @@ import time
 from typing import Any
 
 from absl import logging
-import flax.struct
 import grain
 import jax
 import jax.numpy as jnp
@@ -38,24 +37,14 @@ import tqdm
 from srh_jax import checkpoints
 from srh_jax import eval_lib
 from srh_jax import host_memory
-from srh_jax import losses
 from srh_jax import run_log
 from srh_jax import sharding
-from srh_jax import visualize
+from srh_jax import train_step
 from srh_jax.data import datasets
 from srh_jax.data import pipeline
 from srh_jax.models import srhnet
 
 NUM_HEADS = {"srh": 2, "stacked_gru": 1, "cnn3d": 3}
-
-
-@flax.struct.dataclass
-class TrainState:
-  """What a checkpoint holds: step count, model variables and optimizer state."""
-  step: jax.Array
-  params: Any
-  batch_stats: Any
-  opt_state: Any
 
 
 def check_config(config):
@@ -92,106 +81,6 @@ def num_train_steps(config, steps_per_epoch):
   return int(config.num_epochs * steps_per_epoch)
 
 
-def create_learning_rate_schedule(config, steps_per_epoch):
-  """Piecewise-constant: config.learning_rate, times config.lr_drop_factor after each of
-  config.lr_drop_epochs (converted to steps).
-
-  Returns:
-    an optax schedule, step -> learning rate.
-  """
-  boundaries = {}
-  for epoch in config.lr_drop_epochs:
-    step = int(round(epoch * steps_per_epoch))
-    boundaries[step] = boundaries.get(step, 1.0) * config.lr_drop_factor
-  return optax.piecewise_constant_schedule(config.learning_rate, boundaries)
-
-
-def create_optimizer(config, schedule):
-  """Adam (config.adam_b1, adam_b2) with `schedule`, after optional global-norm clipping."""
-  tx = optax.adam(schedule, b1=config.adam_b1, b2=config.adam_b2)
-  if config.grad_clip_norm > 0:
-    tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
-  return tx
-
-
-def create_train_state(rng, *, model, tx, image_size):
-  """Initialises the model on a (1, h, w, 3) input and the optimizer.
-
-  Args:
-    rng: jax.random key.
-    model: the SRHNet.
-    tx: the optax optimizer.
-    image_size: (h, w) of the init input (the training crop).
-
-  Returns:
-    TrainState at step 0.
-  """
-  dummy = jnp.zeros((1, *image_size, 3), jnp.float32)
-  variables = model.init(rng, dummy, dummy)
-  return TrainState(step=jnp.zeros((), jnp.int32), params=variables["params"],
-                    batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]))
-
-
-def compute_loss(params, batch_stats, batch, *, model, max_disp, loss_weights):
-  """The training loss of a batch, with the BatchNorm statistics of that batch.
-
-  Args:
-    params, batch_stats: the model variables.
-    batch: {"left", "right": (B, h, w, 3) standardised float32; "disparity": (B, h, w) float32;
-      "valid": (B, h, w) bool}.
-    model: the SRHNet (training max_disp).
-    max_disp: the loss covers valid pixels with 0 < gt < max_disp.
-    loss_weights: one weight per head.
-
-  Returns:
-    (loss, (per-head unweighted losses, (B, h, w) disparity of the last head, new batch_stats)).
-  """
-  outs, updates = model.apply({"params": params, "batch_stats": batch_stats}, batch["left"],
-                              batch["right"], train=True, mutable=["batch_stats"])
-  total, partials = losses.disparity_loss(outs, batch["disparity"], batch["valid"],
-                                          max_disp=max_disp, weights=loss_weights)
-  return total, (partials, outs[-1], updates["batch_stats"])
-
-
-def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights):
-  """One optimizer step on a batch (pure; jit it with the model and optimizer bound).
-
-  Args:
-    state: TrainState.
-    batch: as for `compute_loss`.
-    model: the SRHNet (training max_disp).
-    tx: the optax optimizer.
-    schedule: the learning-rate schedule (for the metrics).
-    max_disp: the loss covers valid pixels with 0 < gt < max_disp.
-    loss_weights: one weight per head.
-
-  Returns:
-    (new state, metrics): float32 scalars "loss", "loss_d1", ... (one unweighted loss per head),
-    "epe" (last head, over the loss mask), "grad_norm" and "learning_rate" (of this step).
-  """
-  loss_fn = functools.partial(compute_loss, batch_stats=state.batch_stats, batch=batch,
-                              model=model, max_disp=max_disp, loss_weights=loss_weights)
-  (loss, (partials, disparity, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-      state.params)
-  updates, opt_state = tx.update(grads, state.opt_state, state.params)
-  params = optax.apply_updates(state.params, updates)
-  metrics = {"loss": loss,
-             "epe": losses.end_point_error(disparity, batch["disparity"], batch["valid"], max_disp),
-             "grad_norm": optax.tree.norm(grads),
-             "learning_rate": jnp.asarray(schedule(state.step), jnp.float32)}
-  for i, partial in enumerate(partials):
-    metrics[f"loss_d{i + 1}"] = partial
-  new_state = TrainState(step=state.step + 1, params=params, batch_stats=batch_stats,
-                         opt_state=opt_state)
-  return new_state, metrics
-
-
-# Config fields that only steer the loop around the programs. Every other field, a new knob
-# included, is part of the programs' cache key: changing it builds them again.
-_LOOP_FIELDS = ("num_train_steps", "num_epochs", "log_every_steps", "eval_every_steps",
-                "checkpoint_every_steps", "keep_checkpoints", "progress_bar")
-
-
 @dataclasses.dataclass(frozen=True)
 class Programs:
   """The model, optimizer and the jitted init and train step of one setup."""
@@ -206,13 +95,13 @@ class Programs:
 def _build_programs(config_json, steps_per_epoch, mesh):
   # Built from the key itself, so that nothing outside it can reach the programs.
   config = ml_collections.ConfigDict(json.loads(config_json))
-  schedule = create_learning_rate_schedule(config, steps_per_epoch)
-  tx = create_optimizer(config, schedule)
+  schedule = train_step.create_learning_rate_schedule(config, steps_per_epoch)
+  tx = train_step.create_optimizer(config, schedule)
   model = srhnet.SRHNet(max_disp=config.max_disp, **config.model)
   replicated = sharding.replicated(mesh)
-  init = jax.jit(functools.partial(create_train_state, model=model, tx=tx,
+  init = jax.jit(functools.partial(train_step.create_train_state, model=model, tx=tx,
                                    image_size=tuple(config.crop_size)), out_shardings=replicated)
-  step_fn = functools.partial(train_step, model=model, tx=tx, schedule=schedule,
+  step_fn = functools.partial(train_step.train_step, model=model, tx=tx, schedule=schedule,
                               max_disp=config.max_disp, loss_weights=tuple(config.loss_weights))
   platform = mesh.devices.flat[0].platform
   options = host_memory.scheduler_options(platform) if config.cpu_memory_scheduler else None
@@ -333,41 +222,6 @@ def _check_finite(history, state, step, directory, last_saved):
                            f"{kept} with a lower config.learning_rate or config.grad_clip_norm set")
 
 
-def _evaluate(config, state, dataset, step, writer, workdir):
-  """Evaluates on config.num_eval_images of the eval split; logs scalars and images."""
-  max_disp = eval_lib.eval_max_disp(config)
-  logged = {}
-
-  def keep_images(i, sample, prediction):
-    if i < config.num_eval_images_to_log:
-      logged[i] = (sample, prediction)
-
-  accumulator = eval_lib.evaluate(
-      _host_variables(state), dataset, model_options=dict(config.model),
-      max_disp=max_disp, num_images=config.num_eval_images, on_prediction=keep_images,
-      progress=False)
-  summary = eval_lib.summarize(accumulator, dataset=config.data.name, split=config.eval_split,
-                               max_disp=max_disp, aggregate=config.eval_aggregate)
-  if jax.process_index() == 0:
-    scalars = {k: v for k, v in summary.items() if isinstance(v, float)}
-    run_log.append(os.path.join(workdir, "eval_metrics.jsonl"), {"step": step, **scalars})
-    for name, value in scalars.items():
-      writer.add_scalar(f"eval/{name}", value, step)
-    for i, (sample, prediction) in sorted(logged.items()):
-      gt, valid = sample["disparity"], sample["valid"]
-      writer.add_image(f"eval_{i}/disparity", visualize.colorize_disparity(prediction, 0, max_disp),
-                       step, dataformats="HWC")
-      writer.add_image(f"eval_{i}/ground_truth", visualize.colorize_disparity(
-          np.where(valid, gt, np.nan), 0, max_disp), step, dataformats="HWC")
-      writer.add_image(f"eval_{i}/error", visualize.colorize_error(prediction, gt, valid), step,
-                       dataformats="HWC")
-    writer.flush()
-  logging.info("Evaluation at step %d on %d %s/%s images: %s", step, summary["num_images"],
-               config.data.name, config.eval_split,
-               ", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad3", "d1")))
-  return summary
-
-
 def train_and_evaluate(config, workdir):
   """Trains (or resumes training) as the config says, evaluating and checkpointing on the way.
 
@@ -476,7 +330,8 @@ def train_and_evaluate(config, workdir):
           ckpt.save(step, state, config, iterator.get_state())
           last_saved = step
         if eval_now:
-          _evaluate(config, state, eval_data, step, writer, workdir)
+          eval_lib.evaluate_and_log(config, _host_variables(state), eval_data, step, writer,
+                                    workdir)
           tick = time.time()
       if stop.signal is not None and step != last_saved:
         # The signal came while the host waited for the last step.

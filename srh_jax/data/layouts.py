@@ -6,9 +6,10 @@ a coverage mask over the box and a left-view disparity field D(x, y) over the wh
 |dD/dx| <= MAX_DX so that the map x -> x - D(x, y) is strictly increasing along every row and the
 layer can be rendered into the right view by inverting it (synthetic.py). The layers are:
   a far background (smallish, possibly slanted disparities) that covers the canvas;
+  sometimes a side wall, receding from a frame edge to the background;
   sometimes a ground plane, its disparity rising linearly from a horizon row to the bottom;
-  objects: polygons, ellipses, boxes, poles, wires, fences, rings, frames and shapes with
-    cut-outs, each a plane or a curved field (dome, cylinder, saddle, wave), floating at a random
+  objects (shapes.py): polygons, ellipses, boxes, poles, wires, fences, rings, frames and shapes
+    with cut-outs, each a plane or a curved field (dome, cylinder, saddle, wave), floating at a random
     depth or standing on the ground plane.
 `Layout` holds the knobs; LAYOUTS["out_of_style"] uses field kinds, clutter and camera heights
 that LAYOUTS["train"] never does.
@@ -19,14 +20,14 @@ Example:
 
 import dataclasses
 
-import cv2
 import numpy as np
+
+from srh_jax.data import shapes
 
 # Bound on |dD/dx| of every field: keeps x - D(x, y) strictly increasing (slope >= 0.5).
 MAX_DX = 0.5
 # Disparities stay this far inside [0, max_disp): bilinear rendering may blend neighbours.
 MARGIN = 0.5
-_SHIFT = 4  # subpixel bits for cv2 drawing
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,13 +36,13 @@ class Layout:
 
   Attributes:
     fields: (kind, weight) pairs; kinds: "plane", "dome", "cylinder", "saddle", "wave".
-    shapes: (kind, weight) pairs; kinds: "polygon", "ellipse", "box", "pole", "wire", "fence",
-      "ring", "frame", "cutout".
+    shapes: (kind, weight) pairs; kinds: shapes.KINDS.
     objects: (low, high) number of objects, high exclusive.
     ground_probability: chance of a ground plane.
     horizon: (low, high) horizon row as a fraction of the height.
     standing_probability: chance that an object stands on the ground (when there is one).
     background_max: the background's disparity stays below this fraction of max_disp.
+    wall_probability: chance of a side wall, receding from a frame edge to the background.
   """
   fields: tuple
   shapes: tuple
@@ -50,6 +51,7 @@ class Layout:
   horizon: tuple
   standing_probability: float
   background_max: float
+  wall_probability: float
 
 
 LAYOUTS = {
@@ -62,7 +64,8 @@ LAYOUTS = {
                ground_probability=0.6,
                horizon=(0.25, 0.65),
                standing_probability=0.5,
-               background_max=0.35),
+               background_max=0.35,
+               wall_probability=0.3),
     "out_of_style":
         Layout(fields=(("plane", 1.0), ("saddle", 1.0), ("wave", 1.0)),
                shapes=(("polygon", 1.0), ("box", 1.0), ("pole", 1.5), ("wire", 1.5),
@@ -71,7 +74,8 @@ LAYOUTS = {
                ground_probability=0.8,
                horizon=(0.05, 0.25),
                standing_probability=0.7,
-               background_max=0.2),
+               background_max=0.2,
+               wall_probability=0.15),
 }
 
 
@@ -95,103 +99,6 @@ class Layer:
 def _choose(rng, pairs):
   names, weights = zip(*pairs)
   return names[rng.choice(len(names), p=np.asarray(weights) / np.sum(weights))]
-
-
-def _draw_mask(kind, rng, size, height, width):
-  """Shape mask drawn around the origin, with its own box.
-
-  Args:
-    kind: a shape kind of Layout.shapes.
-    rng: np.random.Generator.
-    size: typical radius in pixels.
-    height, width: canvas size, for the poles' length.
-
-  Returns:
-    (mask, low): mask uint8 (h, w), 1 inside; low (2,) int, the position (x, y) of the mask's
-    pixel (0, 0) relative to the shape's anchor point (a pole's or fence's foot, another
-    shape's centre).
-  """
-  if kind == "pole":
-    length = rng.uniform(0.3, 1.2) * height
-    thick = rng.uniform(1, 6)
-    angle = rng.normal(np.pi / 2, 0.08)
-    ends = np.array([[0, 0], [length * np.cos(angle), -length * np.sin(angle)]])
-    return _polylines([ends], thick)
-  if kind == "wire":
-    length = rng.uniform(0.4, 1.5) * width
-    angle = rng.normal(0, 0.3)
-    sag = rng.uniform(0, 0.1) * length
-    t = np.linspace(-0.5, 0.5, 24)
-    points = np.stack([t * length * np.cos(angle), t * length * np.sin(angle) +
-                       sag * (1 - 4 * t**2)], -1)
-    return _polylines([points], rng.uniform(1, 3))
-  if kind == "fence":
-    count = rng.integers(4, 14)
-    gap = rng.uniform(4, 24)
-    thick = rng.uniform(1.5, min(8, gap - 1.5))
-    tall = rng.uniform(0.1, 0.45) * height
-    bars = [np.array([[i * gap, 0], [i * gap, -tall]]) for i in range(count)]
-    rails = [np.array([[0, -f * tall], [(count - 1) * gap, -f * tall]]) for f in (0.15, 0.85)]
-    return _polylines(bars + rails, thick)
-  angles = np.linspace(0, 2 * np.pi, 40, endpoint=False)
-  aspect = rng.uniform(0.3, 1.0)
-  if kind == "box" or kind == "frame":
-    half = np.array([size, size * aspect]) if rng.random() < 0.5 else np.array(
-        [size * aspect, size])
-    outline = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
-  elif kind == "polygon" or kind == "cutout":
-    count = rng.integers(3, 12)
-    star = rng.random() < 0.3
-    angles = np.sort(rng.uniform(0, 2 * np.pi, count)) if not star else np.linspace(
-        0, 2 * np.pi, 2 * count, endpoint=False)
-    radii = size * (np.where(np.arange(len(angles)) % 2 == 0, 1.0, rng.uniform(0.35, 0.7))
-                    if star else rng.uniform(0.5, 1.0, len(angles)))
-    outline = np.stack([radii * np.cos(angles), radii * np.sin(angles)], -1)
-  else:  # ellipse, ring
-    outline = np.stack([size * np.cos(angles), size * aspect * np.sin(angles)], -1)
-  theta = rng.uniform(0, 2 * np.pi) if kind != "box" else rng.normal(0, 0.05)
-  rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-  outline = outline @ rotation.T
-  holes = []
-  if kind in ("ring", "frame"):
-    holes.append(outline * rng.uniform(0.45, 0.85))
-  elif kind == "cutout":
-    for _ in range(rng.integers(1, 5)):
-      centre = rng.uniform(-0.4, 0.4, 2) * size
-      radius = rng.uniform(0.06, 0.25) * size
-      holes.append(centre + radius * np.stack([np.cos(angles), np.sin(angles)], -1))
-  mask, offset = _fill(outline, 1)
-  for hole in holes:
-    cv2.fillPoly(mask, [_fixed(hole - offset)], 0, lineType=cv2.LINE_8, shift=_SHIFT)
-  return mask, offset
-
-
-def _fixed(points):
-  """Vertices in cv2's fixed point with _SHIFT fractional bits."""
-  return np.round(points * (1 << _SHIFT)).astype(np.int32)
-
-
-def _bounds(points, pad):
-  low = np.floor(points.min(0)).astype(int) - pad
-  high = np.ceil(points.max(0)).astype(int) + pad + 1
-  return low, high
-
-
-def _fill(outline, pad):
-  low, high = _bounds(outline, pad)
-  mask = np.zeros((high[1] - low[1], high[0] - low[0]), np.uint8)
-  cv2.fillPoly(mask, [_fixed(outline - low)], 1, lineType=cv2.LINE_8, shift=_SHIFT)
-  return mask, low
-
-
-def _polylines(lines, thick):
-  pad = int(np.ceil(thick)) + 1
-  low, high = _bounds(np.concatenate(lines), pad)
-  mask = np.zeros((high[1] - low[1], high[0] - low[0]), np.uint8)
-  # cv2 line thickness is whole pixels; the subpixel position still varies.
-  cv2.polylines(mask, [_fixed(line - low) for line in lines], False, 1,
-                thickness=max(1, int(round(thick))), lineType=cv2.LINE_8, shift=_SHIFT)
-  return mask, low
 
 
 def _variation(kind, rng, xs, ys, centre, size):
@@ -262,6 +169,20 @@ def _ground(rng, layout, height, canvas_width, max_disp, integer):
   return Layer((0, canvas_width, top, height), np.ones(field.shape, bool), field, horizon=horizon)
 
 
+def _wall(rng, background, height, width, canvas_width, max_disp):
+  """A side wall: a plane from the background at column x_w, nearer towards the frame edge."""
+  left = rng.random() < 0.5
+  x_w = rng.uniform(0.1, 0.4) * width if left else rng.uniform(0.6, 0.9) * width
+  x0, x1 = (0, int(np.ceil(x_w))) if left else (int(np.floor(x_w)), canvas_width)
+  xs = np.arange(x0, x1, dtype=np.float64)[None, :]
+  # Where it meets the background, a little in front of it, so the corner shows.
+  meets = float(background[:, int(np.clip(x_w, 0, canvas_width - 1))].max()) + 0.5
+  variation = rng.uniform(0.1, MAX_DX) * np.abs(xs - x_w) + np.zeros((height, 1))
+  mask = np.ones(variation.shape, bool)
+  return Layer((x0, x1, 0, height), mask, fit_field(variation, mask, meets, MARGIN,
+                                                    max_disp - MARGIN))
+
+
 def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer):
   """One object layer, or None if it falls outside the canvas."""
   low, high = MARGIN, max_disp - MARGIN
@@ -277,7 +198,7 @@ def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
   # Nearer objects look larger, as in a real scene.
   size = (np.exp(rng.uniform(np.log(0.03), np.log(0.3))) * np.sqrt(height * width) *
           (0.5 + target / max_disp))
-  mask, corner = _draw_mask(kind, rng, size, height, width)
+  mask, corner = shapes.draw(kind, rng, size, height, width)
   x_anchor = rng.uniform(-0.1 * width, width + 0.5 * target)
   if standing:
     origin = np.array([x_anchor, y_b]) + corner - [0, corner[1] + mask.shape[0]]
@@ -337,6 +258,9 @@ def random_layers(rng, layout, height, width, max_disp, integer):
     background = fit_field(slope[0] * xs + slope[1] * ys + 0 * full, full,
                            low + (high - low) * rng.random()**1.5, low, high)
   layers = [Layer((0, canvas_width, 0, height), full, background)]
+  # A wall's slope in x would fold when rounded to integers: integer scenes have none.
+  if not integer and rng.random() < layout.wall_probability:
+    layers.append(_wall(rng, background, height, width, canvas_width, max_disp))
   ground = None
   if rng.random() < layout.ground_probability:
     ground = _ground(rng, layout, height, canvas_width, max_disp, integer)

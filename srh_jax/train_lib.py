@@ -66,6 +66,13 @@ def check_config(config):
   for field in ("log_every_steps", "checkpoint_every_steps"):
     if config[field] <= 0:
       raise ValueError(f"config.{field} must be positive, got {config[field]}")
+  if config.num_workers < 0:
+    raise ValueError(f"config.num_workers must be 0 (load in this process) or a number of worker "
+                     f"processes, got {config.num_workers}")
+  if config.data.name == "synthetic":
+    for field in ("synthetic_length", "synthetic_val_length"):
+      if config.data[field] <= 0:
+        raise ValueError(f"config.data.{field} must be positive, got {config.data[field]}")
   if config.init_checkpoint and not os.path.exists(os.path.expanduser(config.init_checkpoint)):
     raise FileNotFoundError(f"config.init_checkpoint = {config.init_checkpoint!r} does not exist; "
                             "give a training workdir, a variables checkpoint or a .pth file")

@@ -9,8 +9,8 @@ layer can be rendered into the right view by inverting it (synthetic.py). The la
   sometimes a side wall, receding from a frame edge to the background;
   sometimes a ground plane, its disparity rising linearly from a horizon row to the bottom;
   objects (shapes.py): polygons, ellipses, boxes, poles, wires, fences, rings, frames and shapes
-    with cut-outs, each a plane or a curved field (dome, cylinder, saddle, wave), floating at a random
-    depth or standing on the ground plane.
+    with cut-outs, each a plane or a curved field (dome, cylinder, saddle, wave), floating at a
+    random depth or standing on the ground plane.
 `Layout` holds the knobs; LAYOUTS["out_of_style"] uses field kinds, clutter and camera heights
 that LAYOUTS["train"] never does.
 

@@ -143,3 +143,14 @@ def test_sigterm_exits_143_after_saving_and_sigkill_during_a_save_resumes(tmp_pa
   state = train_lib.train_and_evaluate(_config(newest + 1), workdir)
   assert int(state.step) == newest + 1 and _all_finite((state.params, state.batch_stats))
   assert [r["step"] for r in _strict_records(workdir)] == list(range(1, newest + 2))
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("num_workers", -1, r"config.num_workers must be 0 .* got -1"),
+    ("data.synthetic_length", 0, r"config.data.synthetic_length must be positive, got 0"),
+    ("data.synthetic_val_length", -2, r"config.data.synthetic_val_length must be positive"),
+])
+def test_bad_config_fields_are_named_before_anything_runs(tmp_path, key, value, match):
+  with pytest.raises(ValueError, match=match):
+    train_lib.train_and_evaluate(_config(1, **{key: value}), str(tmp_path))
+  assert not os.listdir(tmp_path)  # refused before the workdir was touched

@@ -133,6 +133,11 @@ def right_view_coordinates(disparity, x0, width):
   return u0, j.astype(np.float32) + fraction, inside
 
 
+def _rows(height, width):
+  """float32 (height, width) map of each pixel's row, for cv2.remap."""
+  return np.repeat(np.arange(height, dtype=np.float32)[:, None], width, axis=1)
+
+
 def _composite(view, box, mask, disparity, colour, layer):
   """z-buffer update of one view's (zbuffer, image, ids) over box (x0, x1, y0, y1)."""
   x0, x1, y0, y1 = box
@@ -168,16 +173,24 @@ def render(rng, layout, texture_style, height, width, max_disp, integer):
     texture = _layer_texture(rng, texture_style, layer)
     if index > 0 and layer.horizon is None:
       texture = _shade(rng, texture, layer.disparity)
+    # Both views sample the texture at fractional columns, the left one at a random offset of
+    # the layer (in 1/32 px, cv2.remap's step, so integer scenes stay exact): otherwise only the
+    # right view would be smoothed by interpolation, a difference no real pair has.
+    offset = np.float32(rng.integers(32) / 32)
     if x0 < width:
       end = min(x1, width) - x0
+      columns = np.arange(end, dtype=np.float32)[None, :] + offset
+      colour = cv2.remap(texture, np.repeat(columns, y1 - y0, axis=0), _rows(y1 - y0, end),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
       _composite(views[0], (x0, x0 + end, y0, y1), layer.mask[:, :end], layer.disparity[:, :end],
-                 texture[:, :end], index)
+                 colour, index)
     inverse = right_view_coordinates(layer.disparity, x0, width)
     if inverse is None:
       continue
     u0, position, inside = inverse
-    rows = np.repeat(np.arange(y1 - y0, dtype=np.float32)[:, None], position.shape[1], axis=1)
-    colour = cv2.remap(texture, position, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    rows = _rows(y1 - y0, position.shape[1])
+    colour = cv2.remap(texture, position + offset, rows, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
     coverage = cv2.remap(layer.mask.view(np.uint8), position, rows, cv2.INTER_NEAREST)
     # The point at box column p is seen at u = x0 + p - D, so its disparity is x0 + p - u: exact,
     # where sampling D with cv2.remap would round p to 1/32 px.

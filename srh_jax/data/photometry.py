@@ -28,7 +28,7 @@ def _noise_bank():
   return rng.standard_normal(_NOISE_BANK_LENGTH, dtype=np.float32)
 
 
-def sensor_noise(rng, shape):
+def _sensor_noise(rng, shape):
   """Standard normal noise of the given shape, float32 (read from a bank when it is large)."""
   size = int(np.prod(shape))
   if size > _NOISE_BANK_LENGTH // 2:
@@ -82,7 +82,7 @@ def _view(rng, image, exposure, noise_std):
   if read > 0 or shot > 0:
     noisy = image.astype(np.float32)
     sigma = np.float32(read) + np.float32(shot) * cv2.sqrt(noisy)
-    noisy += sigma * sensor_noise(rng, noisy.shape)
+    noisy += sigma * _sensor_noise(rng, noisy.shape)
     image = to_uint8(noisy)
   if rng.random() < 0.4:
     quality = int(rng.integers(30, 96))

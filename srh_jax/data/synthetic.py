@@ -33,7 +33,8 @@ from srh_jax.data import layouts
 from srh_jax.data import photometry
 from srh_jax.data import textures
 
-STYLES = ("train", "out_of_style")
+# Style names; each has its texture sources (textures.STYLES) and layout (layouts.LAYOUTS).
+STYLES = tuple(textures.STYLES)
 # Pyramid levels blended on the ground plane (up to 2^(levels - 1) texels per pixel).
 _GROUND_LEVELS = 4
 

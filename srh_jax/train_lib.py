@@ -88,6 +88,12 @@ def num_train_steps(config, steps_per_epoch):
   return int(config.num_epochs * steps_per_epoch)
 
 
+# Config fields that only steer the loop around the programs. Every other field, a new knob
+# included, is part of the programs' cache key: changing it builds them again.
+_LOOP_FIELDS = ("num_train_steps", "num_epochs", "log_every_steps", "eval_every_steps",
+                "checkpoint_every_steps", "keep_checkpoints", "progress_bar")
+
+
 @dataclasses.dataclass(frozen=True)
 class Programs:
   """The model, optimizer and the jitted init and train step of one setup."""

@@ -1,10 +1,16 @@
 """Evaluates a checkpoint at full resolution on the dataset and split of a config.
 
-  python evaluate.py --config=configs/sceneflow.py --config.data.root=/data/SceneFlow \
-      --checkpoint=runs/sceneflow --output_dir=out/sceneflow_test [--save_predictions]
+  python evaluate.py --checkpoint=runs/sceneflow --output_dir=out/sceneflow_test
+  python evaluate.py --checkpoint=converted/kitti --config=configs/kitti2015.py \
+      --config.data.root=/data/kitti2015 --output_dir=out/kitti [--save_predictions]
 
-Writes OUT/metrics.json, OUT/per_image.csv and, with --save_predictions, OUT/predictions/ (PFM and
-colour-mapped PNG). The test-time disparity range is --config.eval_max_disp (default: max_disp).
+--checkpoint takes what srh-predict takes: a training workdir (or its checkpoints or step
+folder), a variables checkpoint (converted release weights) or a released .pth file. The
+config defaults to the one saved with a training checkpoint; --config replaces it (needed
+for the other two), and configs/checkpoint.py:PATH loads the saved one for flags to edit.
+Writes OUT/metrics.json, OUT/per_image.csv and, with --save_predictions, OUT/predictions/ (PFM
+and colour-mapped PNG). The test-time disparity range is config.eval_max_disp (default:
+max_disp).
 """
 
 from absl import app
@@ -14,21 +20,23 @@ from ml_collections import config_flags
 from srh_jax import eval_lib
 
 _CHECKPOINT = flags.DEFINE_string(
-    "checkpoint", None, "A training workdir, its checkpoints folder or one step's folder.",
-    required=True)
+    "checkpoint", None, "A training workdir (or its checkpoints or step folder), a variables "
+    "checkpoint or a released .pth file.", required=True)
 _OUTPUT_DIR = flags.DEFINE_string("output_dir", None, "Folder for the results.", required=True)
 _SAVE_PREDICTIONS = flags.DEFINE_bool("save_predictions", False,
                                       "Write each prediction as PFM and colour-mapped PNG.")
 _NUM_IMAGES = flags.DEFINE_integer("num_images", -1,
                                    "Evaluate this many evenly spaced images (-1: all).")
-config_flags.DEFINE_config_file("config", "configs/synthetic.py", "Configuration file.",
-                                lock_config=True)
+config_flags.DEFINE_config_file(
+    "config", None, "Configuration file (default: the config saved with the training checkpoint).",
+    lock_config=True)
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-  summary = eval_lib.evaluate_checkpoint(flags.FLAGS.config, _CHECKPOINT.value, _OUTPUT_DIR.value,
+  config = flags.FLAGS.config or eval_lib.saved_config(_CHECKPOINT.value)
+  summary = eval_lib.evaluate_checkpoint(config, _CHECKPOINT.value, _OUTPUT_DIR.value,
                                          num_images=_NUM_IMAGES.value,
                                          save_predictions=_SAVE_PREDICTIONS.value)
   print(", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad2", "bad3", "d1")),

@@ -4,7 +4,7 @@ Not a script: `memory_scaling.py` and `speed.py` import it (run them from the
 repository root with PYTHONPATH=.). XLA reads XLA_FLAGS when jax is first imported,
 so the scripts set it from their --xla_flags option before importing this module.
 
-A training step here is the gradient of the training loss (`train_lib.compute_loss`, the
+A training step here is the gradient of the training loss (`train_step.compute_loss`, the
 loss train.py optimises) with respect to the parameters, BatchNorm statistics updated; no
 optimiser update. Models are built as everywhere else: `srhnet.SRHNet(max_disp=..., **fields)`.
 """
@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from srh_jax import host_memory
-from srh_jax import train_lib
+from srh_jax import train_step
 from srh_jax.models import aggregation
 from srh_jax.models import cost
 from srh_jax.models import srhnet
@@ -71,13 +71,13 @@ def eval_fn(model):
 
 def train_fn(model):
   """(variables, left, right, gt) -> ((loss, aux), grads w.r.t. params) of
-  `train_lib.compute_loss`, every pixel's ground truth valid (the loss still covers only
+  `train_step.compute_loss`, every pixel's ground truth valid (the loss still covers only
   0 < gt < max_disp)."""
   weights = LOSS_WEIGHTS[model.aggregation]
 
   def loss_fn(params, batch_stats, left, right, gt):
     batch = {"left": left, "right": right, "disparity": gt, "valid": jnp.ones(gt.shape, bool)}
-    return train_lib.compute_loss(params, batch_stats, batch, model=model,
+    return train_step.compute_loss(params, batch_stats, batch, model=model,
                                   max_disp=model.max_disp, loss_weights=weights)
 
   grad = jax.value_and_grad(loss_fn, has_aux=True)

@@ -1,22 +1,44 @@
-"""Orbax checkpoints of a training run: train state, config and the data iterator's position.
+"""Every checkpoint format of srh-jax, and one loader of model variables for all of them.
 
-  ckpt = checkpoints.Checkpointer(workdir + "/checkpoints", keep=3)
+  variables, model_config = checkpoints.load_variables(path)       # any format below
+  model = SRHNet(max_disp=..., aggregation=model_config.get("aggregation", "srh"))
+  ckpt = checkpoints.Checkpointer(workdir + "/checkpoints", keep=3)  # training
   ckpt.save(step, state, config, data_state)
   state, config_dict, data_state = ckpt.restore(abstract_state)       # latest step
-  variables = checkpoints.load_variables(path)                          # for evaluation
 
-Each step's folder holds three items: "state" (the train state pytree), "config" (the run's
-ConfigDict as JSON) and "data" (the input iterator's get_state(), as JSON; bytes are stored
-base64-encoded) so that a resumed run sees exactly the batches it would have seen.
+  python -m srh_jax.checkpoints SRHNet_kitti.pth converted/kitti     # .pth -> variables
+
+The formats:
+- A training checkpoint (`Checkpointer`): a run's workdir/checkpoints/<step>/ with three
+  orbax items: "state" (the train state pytree), "config" (the run's ConfigDict as JSON) and
+  "data" (the input iterator's get_state(), as JSON; bytes base64-encoded) so that a resumed
+  run sees exactly the batches it would have seen.
+- A variables checkpoint (`save_variables`): a directory holding an orbax checkpoint of
+  {"params", "batch_stats"} under `variables/` and the model fields that belong to the
+  weights (`MODEL_FIELDS`: max_disp at training, aggregation) in `model.json`. The converted
+  release weights take this form.
+- The authors' released PyTorch `.pth` file, converted as it is read (`srh_jax.convert_pytorch`;
+  needs torch, `pip install 'srh-jax[torch]'`).
 """
 
+import argparse
 import base64
 import json
 import os
+import pickle
+import shutil
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from srh_jax import convert_pytorch
+
+VARIABLES_SUBDIR = "variables"
+MODEL_FILE = "model.json"
+_FORMAT = "srh-jax variables"
+# Model fields a variables checkpoint records; the rest are run-time choices.
+MODEL_FIELDS = ("max_disp", "aggregation")
 
 
 def _to_builtin(value):
@@ -133,15 +155,14 @@ def load_config(path):
     return manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
 
 
-def load_variables(path):
-  """The model variables of a training checkpoint, on the default device.
+def training_step(path):
+  """The step a training checkpoint path stands for: the latest, or the one a step's folder
+  names. Raises FileNotFoundError where path holds no training checkpoint."""
+  return _resolve(path)[1]
 
-  Args:
-    path: a run's workdir, its checkpoints folder, or one step's folder (.../checkpoints/1000).
 
-  Returns:
-    ({"params": ..., "batch_stats": ...}, step).
-  """
+def _load_training_variables(path):
+  """{"params", "batch_stats"} of a training checkpoint, on the default device."""
   directory, step = _resolve(path)
   state_path = os.path.join(directory, str(step), "state")
   checkpointer = ocp.PyTreeCheckpointer()
@@ -149,7 +170,140 @@ def load_variables(path):
   sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
   abstract = {key: jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=sharding),
                                 tree[key]) for key in ("params", "batch_stats")}
-  variables = checkpointer.restore(state_path, args=ocp.args.PyTreeRestore(
+  return checkpointer.restore(state_path, args=ocp.args.PyTreeRestore(
       abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract),
       partial_restore=True))
-  return variables, step
+
+
+def _training_model_config(path):
+  """The `MODEL_FIELDS` recorded in a training checkpoint's config item."""
+  config = load_config(path)
+  model_config = {}
+  if "max_disp" in config:
+    model_config["max_disp"] = config["max_disp"]
+  if "aggregation" in config.get("model", {}):
+    model_config["aggregation"] = config["model"]["aggregation"]
+  return model_config
+
+
+def save_variables(path, variables, model_config, *, source="", overwrite=False):
+  """Writes a variables checkpoint: `variables/` (orbax) and `model.json`.
+
+  Args:
+    path: directory to create.
+    variables: {"params", "batch_stats"} trees of arrays.
+    model_config: the `MODEL_FIELDS` of the model the variables belong to.
+    source: a note on where the variables came from, kept in model.json.
+    overwrite: replace an existing variables checkpoint at path (other directories are
+      never removed).
+  """
+  path = os.path.abspath(os.fspath(path))
+  unknown = sorted(set(model_config) - set(MODEL_FIELDS))
+  if unknown:
+    raise ValueError(f"model_config: unknown fields {unknown}; expected {MODEL_FIELDS}")
+  if os.path.exists(path):
+    if not overwrite:
+      raise FileExistsError(f"{path} exists; choose another directory or pass overwrite "
+                            "(--overwrite)")
+    if not os.path.isfile(os.path.join(path, MODEL_FILE)):
+      raise FileExistsError(f"{path} exists and is not a variables checkpoint (no {MODEL_FILE}); "
+                            "not removing it")
+    shutil.rmtree(path)
+  os.makedirs(path)
+  checkpointer = ocp.StandardCheckpointer()
+  checkpointer.save(os.path.join(path, VARIABLES_SUBDIR),
+                    {"params": variables["params"], "batch_stats": variables["batch_stats"]})
+  checkpointer.wait_until_finished()
+  with open(os.path.join(path, MODEL_FILE), "w") as f:
+    json.dump({"format": _FORMAT, "model": dict(model_config), "source": source}, f, indent=2)
+
+
+def _load_variables_checkpoint(path):
+  model_file = os.path.join(path, MODEL_FILE)
+  with open(model_file) as f:
+    meta = json.load(f)
+  if meta.get("format") != _FORMAT:
+    raise ValueError(f"{model_file}: format {meta.get('format')!r}, expected {_FORMAT!r}")
+  variables = ocp.StandardCheckpointer().restore(os.path.join(path, VARIABLES_SUBDIR))
+  return variables, meta["model"]
+
+
+def _load_torch(path):
+  try:
+    state_dict = convert_pytorch.load_torch_checkpoint(path)
+  except (OSError, EOFError, RuntimeError, pickle.UnpicklingError) as e:
+    raise ValueError(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e}); pass "
+                     "a released .pth file, a variables checkpoint or a training workdir") from e
+  variables, _ = convert_pytorch.convert_state_dict(state_dict)
+  return variables, {"max_disp": convert_pytorch.RELEASE_MAX_DISP, "aggregation": "srh"}
+
+
+def load_variables(path):
+  """Model variables and the model fields they belong to, from any checkpoint format.
+
+  Args:
+    path: a training checkpoint (a run's workdir, its checkpoints folder, or one step's
+      folder: the latest step unless a step's folder is given), a variables checkpoint
+      (`save_variables`), or a released PyTorch .pth file (converted on the fly; needs torch).
+
+  Returns:
+    (variables {"params", "batch_stats"}, model_config: the `MODEL_FIELDS` recorded).
+  """
+  path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+  if os.path.isfile(path):
+    return _load_torch(path)
+  if os.path.isfile(os.path.join(path, MODEL_FILE)):
+    return _load_variables_checkpoint(path)
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f"checkpoint {path} does not exist; pass a training workdir (or its "
+                            "checkpoints or step folder), a variables checkpoint or a .pth file")
+  try:
+    _resolve(path)
+  except FileNotFoundError as e:
+    raise FileNotFoundError(f"{path} is neither a variables checkpoint (no {MODEL_FILE}) nor a "
+                            f"training checkpoint ({e})") from None
+  return _load_training_variables(path), _training_model_config(path)
+
+
+def convert_torch_checkpoint(checkpoint_path, out_dir, *, max_disp=convert_pytorch.RELEASE_MAX_DISP,
+                             overwrite=False):
+  """Converts a released .pth file into a variables checkpoint directory.
+
+  Args:
+    checkpoint_path: the authors' .pth file.
+    out_dir: directory to write (see `save_variables`).
+    max_disp: the disparity range the weights were trained with, recorded for reference.
+    overwrite: replace an existing out_dir.
+
+  Returns:
+    (variables, dropped) as `convert_pytorch.convert_state_dict` returns them.
+  """
+  variables, dropped = convert_pytorch.convert_state_dict(
+      convert_pytorch.load_torch_checkpoint(checkpoint_path))
+  save_variables(out_dir, variables, {"max_disp": max_disp, "aggregation": "srh"},
+                 source=f"converted from the PyTorch checkpoint {checkpoint_path}",
+                 overwrite=overwrite)
+  return variables, dropped
+
+
+def main(argv=None):
+  """`python -m srh_jax.checkpoints RELEASE.pth OUT_DIR`: writes a variables checkpoint."""
+  parser = argparse.ArgumentParser(
+      prog="python -m srh_jax.checkpoints",
+      description="Converts the authors' released PyTorch checkpoint into a variables checkpoint.")
+  parser.add_argument("checkpoint", help="the released .pth file")
+  parser.add_argument("out_dir", help="directory for the converted variables checkpoint")
+  parser.add_argument("--max_disp", type=int, default=convert_pytorch.RELEASE_MAX_DISP,
+                      help="disparity range the weights were trained with (default %(default)s)")
+  parser.add_argument("--overwrite", action="store_true", help="replace an existing out_dir")
+  args = parser.parse_args(argv)
+  variables, dropped = convert_torch_checkpoint(args.checkpoint, args.out_dir,
+                                                max_disp=args.max_disp, overwrite=args.overwrite)
+  for module, count in dropped.items():
+    print(f"dropped unused module {module} ({count:,} parameters)")
+  count = sum(v.size for v in jax.tree.leaves(variables["params"]))
+  print(f"wrote {args.out_dir}: {count:,} parameters")
+
+
+if __name__ == "__main__":
+  main()

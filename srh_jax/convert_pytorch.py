@@ -1,6 +1,6 @@
 """Imports the authors' released PyTorch checkpoints as this project's variables checkpoint.
 
-  python -m srh_jax.convert_pytorch SRHNet_kitti.pth converted/kitti
+  python -m srh_jax.checkpoints SRHNet_kitti.pth converted/kitti   # writes a variables checkpoint
   srh-predict left.png right.png --checkpoint converted/kitti --pfm
 
 A release checkpoint is a dict whose 'state_dict' holds the keys of
@@ -20,14 +20,10 @@ torch is an optional extra (`pip install .[torch]`), imported only to read the .
 `convert_state_dict` itself takes any mapping of arrays.
 """
 
-import argparse
 import importlib.resources
 import re
 
-import jax
 import numpy as np
-
-from srh_jax import inference
 
 REFERENCE = "reference/srhnet_pytorch_state_dict.txt"
 # Modules of the release that its forward pass never calls.
@@ -190,43 +186,3 @@ def load_torch_checkpoint(path):
   if not isinstance(checkpoint, dict):
     raise CheckpointMismatchError(f"{path}: expected a dict, got {type(checkpoint).__name__}")
   return checkpoint.get("state_dict", checkpoint)
-
-
-def convert_checkpoint(checkpoint_path, out_dir, *, max_disp=RELEASE_MAX_DISP, overwrite=False):
-  """Converts a released .pth file into a variables checkpoint directory.
-
-  Args:
-    checkpoint_path: the authors' .pth file.
-    out_dir: directory to write (see `inference.save_variables`).
-    max_disp: the disparity range the weights were trained with, recorded for reference.
-    overwrite: replace an existing out_dir.
-
-  Returns:
-    (variables, dropped) as `convert_state_dict` returns them.
-  """
-  variables, dropped = convert_state_dict(load_torch_checkpoint(checkpoint_path))
-  inference.save_variables(
-      out_dir, variables, {"max_disp": max_disp, "aggregation": "srh"},
-      source=f"converted from the PyTorch checkpoint {checkpoint_path}", overwrite=overwrite)
-  return variables, dropped
-
-
-def main(argv=None):
-  parser = argparse.ArgumentParser(
-      prog="python -m srh_jax.convert_pytorch", description=__doc__.split("\n\n")[0])
-  parser.add_argument("checkpoint", help="the released .pth file")
-  parser.add_argument("out_dir", help="directory for the converted variables checkpoint")
-  parser.add_argument("--max_disp", type=int, default=RELEASE_MAX_DISP,
-                      help="disparity range the weights were trained with (default %(default)s)")
-  parser.add_argument("--overwrite", action="store_true", help="replace an existing out_dir")
-  args = parser.parse_args(argv)
-  variables, dropped = convert_checkpoint(args.checkpoint, args.out_dir,
-                                          max_disp=args.max_disp, overwrite=args.overwrite)
-  for module, count in dropped.items():
-    print(f"dropped unused module {module} ({count:,} parameters)")
-  count = sum(v.size for v in jax.tree.leaves(variables["params"]))
-  print(f"wrote {args.out_dir}: {count:,} parameters")
-
-
-if __name__ == "__main__":
-  main()

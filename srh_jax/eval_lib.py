@@ -15,12 +15,15 @@ import json
 import os
 
 from absl import logging
+import jax
+import ml_collections
 import numpy as np
 import tqdm
 
 from srh_jax import checkpoints
 from srh_jax import inference
 from srh_jax import metrics
+from srh_jax import run_log
 from srh_jax import visualize
 from srh_jax.data import datasets
 from srh_jax.data import io
@@ -135,9 +138,19 @@ def write_per_image_csv(path, records):
     writer.writerows(records)
 
 
+def saved_config(checkpoint):
+  """The config saved with a training checkpoint (a run's workdir, its checkpoints folder or
+  one step's folder), as a ConfigDict; ValueError for a checkpoint that holds none."""
+  try:
+    return ml_collections.ConfigDict(checkpoints.load_config(checkpoint))
+  except FileNotFoundError as e:
+    raise ValueError(f"{checkpoint} holds no saved config (only training checkpoints do: {e}); "
+                     "pass one, e.g. --config=configs/kitti2015.py") from None
+
+
 def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_predictions=False,
                         progress=True):
-  """Evaluates a training checkpoint on config.data / config.eval_split and writes the results.
+  """Evaluates a checkpoint on config.data / config.eval_split and writes the results.
 
   Writes output_dir/metrics.json (`summarize`), output_dir/per_image.csv and, with
   save_predictions, output_dir/predictions/<name>.pfm (float32 disparity) and <name>.png (colour
@@ -146,7 +159,9 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
   Args:
     config: ConfigDict of configs/default.py (data, eval_split, model, max_disp, eval_max_disp,
       eval_aggregate).
-    checkpoint: a run's workdir, its checkpoints folder, or one step's folder.
+    checkpoint: any format of `checkpoints.load_variables`: a training run's workdir, its
+      checkpoints folder or one step's folder; a variables checkpoint (converted release
+      weights); a released .pth file (needs torch).
     output_dir: where to write (created).
     num_images: -1 for the whole split, else that many evenly spaced images.
     save_predictions: also write each prediction.
@@ -157,7 +172,14 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
   """
   check_model_config(config)
   max_disp = eval_max_disp(config)
-  variables, step = checkpoints.load_variables(checkpoint)
+  variables, model_config = checkpoints.load_variables(checkpoint)
+  if model_config.get("aggregation", config.model.aggregation) != config.model.aggregation:
+    raise ValueError(f"{checkpoint} holds an aggregation {model_config['aggregation']!r} model but "
+                     f"config.model.aggregation is {config.model.aggregation!r}")
+  try:
+    step = checkpoints.training_step(checkpoint)
+  except FileNotFoundError:
+    step = None  # a variables checkpoint or a .pth file
   dataset = datasets.build(config.data, config.eval_split)
   os.makedirs(output_dir, exist_ok=True)
   prediction_dir = os.path.join(output_dir, "predictions")
@@ -170,8 +192,8 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
     io.write_pfm(stem + ".pfm", prediction)
     visualize.write_png(stem + ".png", visualize.colorize_disparity(prediction, 0, max_disp))
 
-  logging.info("Evaluating %s (step %d) on %s/%s, max_disp %d", checkpoint, step, config.data.name,
-               config.eval_split, max_disp)
+  logging.info("Evaluating %s (step %s) on %s/%s, max_disp %d", checkpoint, step,
+               config.data.name, config.eval_split, max_disp)
   accumulator = evaluate(variables, dataset, model_options=dict(config.model), max_disp=max_disp,
                          num_images=num_images, on_prediction=save if save_predictions else None,
                          progress=progress)
@@ -182,4 +204,52 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
   with open(os.path.join(output_dir, "metrics.json"), "w") as f:
     json.dump(summary, f, indent=2)
   write_per_image_csv(os.path.join(output_dir, "per_image.csv"), accumulator.records)
+  return summary
+
+
+def evaluate_and_log(config, variables, dataset, step, writer, workdir):
+  """Evaluation during training: config.num_eval_images of the eval split, the scalars
+  appended to workdir/eval_metrics.jsonl and, with images, written to TensorBoard.
+
+  Args:
+    config: the training ConfigDict.
+    variables: this process's copy of the model variables (numpy).
+    dataset: the eval split.
+    step: the training step, for the records.
+    writer: the tensorboardX writer (None off the chief process).
+    workdir: the run's folder.
+
+  Returns:
+    the `summarize` dict.
+  """
+  max_disp = eval_lib.eval_max_disp(config)
+  logged = {}
+
+  def keep_images(i, sample, prediction):
+    if i < config.num_eval_images_to_log:
+      logged[i] = (sample, prediction)
+
+  accumulator = eval_lib.evaluate(
+      variables, dataset, model_options=dict(config.model),
+      max_disp=max_disp, num_images=config.num_eval_images, on_prediction=keep_images,
+      progress=False)
+  summary = eval_lib.summarize(accumulator, dataset=config.data.name, split=config.eval_split,
+                               max_disp=max_disp, aggregate=config.eval_aggregate)
+  if jax.process_index() == 0:
+    scalars = {k: v for k, v in summary.items() if isinstance(v, float)}
+    run_log.append(os.path.join(workdir, "eval_metrics.jsonl"), {"step": step, **scalars})
+    for name, value in scalars.items():
+      writer.add_scalar(f"eval/{name}", value, step)
+    for i, (sample, prediction) in sorted(logged.items()):
+      gt, valid = sample["disparity"], sample["valid"]
+      writer.add_image(f"eval_{i}/disparity", visualize.colorize_disparity(prediction, 0, max_disp),
+                       step, dataformats="HWC")
+      writer.add_image(f"eval_{i}/ground_truth", visualize.colorize_disparity(
+          np.where(valid, gt, np.nan), 0, max_disp), step, dataformats="HWC")
+      writer.add_image(f"eval_{i}/error", visualize.colorize_error(prediction, gt, valid), step,
+                       dataformats="HWC")
+    writer.flush()
+  logging.info("Evaluation at step %d on %d %s/%s images: %s", step, summary["num_images"],
+               config.data.name, config.eval_split,
+               ", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad3", "d1")))
   return summary

@@ -18,6 +18,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 
+from srh_jax import checkpoints
 from srh_jax import inference
 from srh_jax.data import transforms
 from srh_jax.models import srhnet
@@ -35,7 +36,7 @@ def evaluation_function(variables, height, width, max_disp, **model_options):
   Returns:
     fn(left, right): uint8 (B, height, width, 3) each -> float32 (B, height, width).
   """
-  inference.check_max_disp(max_disp)
+  srhnet.check_max_disp(max_disp)
   model = srhnet.SRHNet(max_disp=max_disp, **model_options)
   padded_h, padded_w = inference.padded_size(height, width)
   pad = ((0, 0), (padded_h - height, 0), (padded_w - width, 0), (0, 0))
@@ -72,7 +73,8 @@ def main(argv=None):
                                    description=__doc__.split("\n\n")[0])
   parser.add_argument("out", help="file to write the serialised function to")
   parser.add_argument("--checkpoint", required=True,
-                      help="a variables checkpoint or a training run's workdir / checkpoint")
+                      help="a variables checkpoint, a training run's workdir / checkpoint, or a "
+                      "released .pth file (needs torch)")
   parser.add_argument("--height", type=int, required=True, help="image height")
   parser.add_argument("--width", type=int, required=True, help="image width")
   parser.add_argument("--max_disp", type=int, required=True, help="disparity range, multiple of 4")
@@ -82,10 +84,10 @@ def main(argv=None):
                       help="'streaming' (default) keeps memory flat in max_disp")
   args = parser.parse_args(argv)
   try:
-    inference.check_max_disp(args.max_disp)
+    srhnet.check_max_disp(args.max_disp, "--max_disp")
   except ValueError as e:
     parser.error(str(e))
-  variables, model_config = inference.load_variables(args.checkpoint)
+  variables, model_config = checkpoints.load_variables(args.checkpoint)
   exported = export(variables, args.height, args.width, args.max_disp,
                     platforms=args.platforms.split(","), regression=args.regression,
                     aggregation=model_config.get("aggregation", "srh"))

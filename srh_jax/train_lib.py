@@ -16,21 +16,15 @@ parameter or BatchNorm statistic stops the run with FloatingPointError, saving n
 checkpoint is written only when the state in it is finite.
 """
 
-import dataclasses
-import functools
-import json
 import os
 import signal
 import time
-from typing import Any
 
 from absl import logging
 import grain
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
-import optax
 import tensorboardX
 import tqdm
 
@@ -42,7 +36,6 @@ from srh_jax import sharding
 from srh_jax import train_step
 from srh_jax.data import datasets
 from srh_jax.data import pipeline
-from srh_jax.models import srhnet
 
 NUM_HEADS = {"srh": 2, "stacked_gru": 1, "cnn3d": 3}
 
@@ -86,62 +79,6 @@ def num_train_steps(config, steps_per_epoch):
   if config.num_train_steps > 0:
     return int(config.num_train_steps)
   return int(config.num_epochs * steps_per_epoch)
-
-
-# Config fields that only steer the loop around the programs. Every other field, a new knob
-# included, is part of the programs' cache key: changing it builds them again.
-_LOOP_FIELDS = ("num_train_steps", "num_epochs", "log_every_steps", "eval_every_steps",
-                "checkpoint_every_steps", "keep_checkpoints", "progress_bar")
-
-
-@dataclasses.dataclass(frozen=True)
-class Programs:
-  """The model, optimizer and the jitted init and train step of one setup."""
-  model: srhnet.SRHNet
-  tx: optax.GradientTransformation
-  schedule: Any
-  init: Any  # rng -> replicated TrainState
-  train_step: Any  # (state, sharded batch) -> (state, metrics); the state is donated
-
-
-@functools.lru_cache(maxsize=8)
-def _build_programs(config_json, steps_per_epoch, mesh):
-  # Built from the key itself, so that nothing outside it can reach the programs.
-  config = ml_collections.ConfigDict(json.loads(config_json))
-  schedule = train_step.create_learning_rate_schedule(config, steps_per_epoch)
-  tx = train_step.create_optimizer(config, schedule)
-  model = srhnet.SRHNet(max_disp=config.max_disp, **config.model)
-  replicated = sharding.replicated(mesh)
-  init = jax.jit(functools.partial(train_step.create_train_state, model=model, tx=tx,
-                                   image_size=tuple(config.crop_size)), out_shardings=replicated)
-  step_fn = functools.partial(train_step.train_step, model=model, tx=tx, schedule=schedule,
-                              max_disp=config.max_disp, loss_weights=tuple(config.loss_weights))
-  platform = mesh.devices.flat[0].platform
-  options = host_memory.scheduler_options(platform) if config.cpu_memory_scheduler else None
-  step_fn = jax.jit(step_fn, in_shardings=(replicated, sharding.batch_sharding(mesh)),
-                    out_shardings=(replicated, replicated), donate_argnums=0,
-                    compiler_options=options)
-  return Programs(model=model, tx=tx, schedule=schedule, init=init, train_step=step_fn)
-
-
-def make_programs(config, steps_per_epoch, mesh):
-  """The model, optimizer, jitted init and jitted train step for a config on a mesh.
-
-  Cached per process on the config's JSON (all fields but the loop's `_LOOP_FIELDS`),
-  steps_per_epoch and mesh, so that repeated `train_and_evaluate` calls (resuming, tests,
-  sweeps) reuse the compiled programs and any other change of the config builds them again.
-
-  Args:
-    config: the training ConfigDict.
-    steps_per_epoch: optimizer steps per epoch (for the learning-rate schedule).
-    mesh: the data-parallel mesh.
-
-  Returns:
-    Programs.
-  """
-  key = {k: v for k, v in json.loads(config.to_json_best_effort()).items()
-         if k not in _LOOP_FIELDS}
-  return _build_programs(json.dumps(key, sort_keys=True), int(steps_per_epoch), mesh)
 
 
 def _host_variables(state):
@@ -263,7 +200,7 @@ def train_and_evaluate(config, workdir):
   eval_data = datasets.build(config.data, config.eval_split) if evaluating else None
   steps_per_epoch = max(1, len(train_data) // config.batch_size)
   total_steps = num_train_steps(config, steps_per_epoch)
-  programs = make_programs(config, steps_per_epoch, mesh)
+  programs = train_step.make_programs(config, steps_per_epoch, mesh)
   iterator = pipeline.make_train_iterator(
       train_data, batch_size=local_batch, crop_size=tuple(config.crop_size), seed=config.seed,
       augment=config.data.augment, num_workers=config.num_workers, max_disp=config.max_disp,

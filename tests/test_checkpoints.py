@@ -1,4 +1,5 @@
-"""Tests of srh_jax/checkpoints.py: round trips, retention, exact data-iterator resumption."""
+"""Tests of srh_jax/checkpoints.py: round trips, retention, exact data-iterator resumption, and
+one loader of variables for every format (training, variables, .pth)."""
 
 import os
 
@@ -10,7 +11,8 @@ import optax
 import pytest
 
 from srh_jax import checkpoints
-from srh_jax import train_lib
+from srh_jax import convert_pytorch
+from srh_jax import train_step
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
@@ -19,7 +21,7 @@ from srh_jax.data import transforms
 def _state(value):
   params = {"conv": {"kernel": jnp.full((3, 3), value, jnp.float32)}}
   tx = optax.adam(1e-3)
-  return train_lib.TrainState(step=jnp.asarray(int(value), jnp.int32), params=params,
+  return train_step.TrainState(step=jnp.asarray(int(value), jnp.int32), params=params,
                               batch_stats={"bn": {"mean": jnp.arange(4.0) * value}},
                               opt_state=tx.init(params))
 
@@ -65,9 +67,10 @@ def test_load_variables_accepts_workdir_checkpoints_or_step_folder(tmp_path, whi
   ckpt.close()
   path = {"workdir": tmp_path, "checkpoints": tmp_path / "checkpoints",
           "step": tmp_path / "checkpoints" / "1"}[which]
-  variables, step = checkpoints.load_variables(str(path))
+  variables, model_config = checkpoints.load_variables(str(path))
   value = 1.0 if which == "step" else 5.0
-  assert step == int(value)
+  assert checkpoints.training_step(str(path)) == int(value)
+  assert model_config == {}  # _config() records neither max_disp nor model.aggregation
   np.testing.assert_array_equal(variables["params"]["conv"]["kernel"], np.full((3, 3), value))
   np.testing.assert_array_equal(variables["batch_stats"]["bn"]["mean"], np.arange(4.0) * value)
 
@@ -75,6 +78,74 @@ def test_load_variables_accepts_workdir_checkpoints_or_step_folder(tmp_path, whi
 def test_load_variables_of_a_missing_path_is_a_clear_error(tmp_path):
   with pytest.raises(FileNotFoundError, match="does not exist"):
     checkpoints.load_variables(str(tmp_path / "nowhere"))
+  with pytest.raises(FileNotFoundError, match="neither a variables checkpoint .* nor a training"):
+    checkpoints.load_variables(tmp_path)
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    checkpoints.training_step(str(tmp_path / "nowhere"))
+
+
+def test_a_file_that_is_no_pytorch_checkpoint_is_named(tmp_path):
+  pytest.importorskip("torch")
+  (tmp_path / "model.pth").write_bytes(b"")
+  with pytest.raises(ValueError, match="model.pth: not a readable PyTorch checkpoint"):
+    checkpoints.load_variables(tmp_path / "model.pth")
+
+
+def test_save_variables_never_removes_another_directory(tmp_path):
+  (tmp_path / "keep.txt").write_text("user data")
+  with pytest.raises(FileExistsError, match="not removing it"):
+    checkpoints.save_variables(tmp_path, {"params": {}, "batch_stats": {}}, {}, overwrite=True)
+  assert (tmp_path / "keep.txt").exists()
+  with pytest.raises(FileExistsError, match="--overwrite"):
+    checkpoints.save_variables(tmp_path, {"params": {}, "batch_stats": {}}, {})
+  with pytest.raises(ValueError, match="unknown fields \\['regression'\\]"):
+    checkpoints.save_variables(tmp_path / "new", {"params": {}, "batch_stats": {}},
+                               {"regression": "volume"})
+
+
+def _variables(value):
+  return {"params": {"conv": {"kernel": np.full((3, 3), value, np.float32)}},
+          "batch_stats": {"bn": {"mean": np.arange(4.0, dtype=np.float32) * value}}}
+
+
+def test_one_loader_for_training_and_variables_checkpoints(tmp_path):
+  state = _state(3.0)
+  config = ml_collections.ConfigDict({"max_disp": 64, "model": {"aggregation": "cnn3d"}})
+  ckpt = checkpoints.Checkpointer(tmp_path / "run" / "checkpoints")
+  ckpt.save(3, state, config, {})
+  ckpt.close()
+  variables, model_config = checkpoints.load_variables(tmp_path / "run")
+  assert model_config == {"max_disp": 64, "aggregation": "cnn3d"}
+  jax.tree.map(np.testing.assert_array_equal, variables,
+               {"params": state.params, "batch_stats": state.batch_stats})
+
+  checkpoints.save_variables(tmp_path / "converted", _variables(2.0),
+                             {"max_disp": 192, "aggregation": "srh"}, source="a test")
+  variables, model_config = checkpoints.load_variables(tmp_path / "converted")
+  assert model_config == {"max_disp": 192, "aggregation": "srh"}
+  jax.tree.map(np.testing.assert_array_equal, variables, _variables(2.0))
+  with pytest.raises(FileNotFoundError, match="no checkpoint steps"):
+    checkpoints.training_step(tmp_path / "converted")
+
+
+def test_a_pth_file_loads_as_its_conversion(tmp_path, capsys):
+  torch = pytest.importorskip("torch")
+  rng = np.random.default_rng(0)
+  state_dict = {"module." + k: torch.from_numpy(rng.standard_normal(shape).astype(np.float32))
+                for k, shape in convert_pytorch.reference_shapes().items()
+                if not k.endswith("num_batches_tracked")}
+  torch.save({"epoch": 1, "state_dict": state_dict}, tmp_path / "release.pth")
+  expected, _ = convert_pytorch.convert_state_dict(state_dict)
+  variables, model_config = checkpoints.load_variables(tmp_path / "release.pth")
+  assert model_config == {"max_disp": convert_pytorch.RELEASE_MAX_DISP, "aggregation": "srh"}
+  jax.tree.map(np.testing.assert_array_equal, variables, expected)
+  # The command line writes the same variables as a variables checkpoint.
+  checkpoints.main([str(tmp_path / "release.pth"), str(tmp_path / "converted")])
+  assert "dropped unused module conv_start" in capsys.readouterr().out
+  variables, model_config = checkpoints.load_variables(tmp_path / "converted")
+  assert model_config["aggregation"] == "srh"
+  assert "release.pth" in (tmp_path / "converted" / checkpoints.MODEL_FILE).read_text()
+  jax.tree.map(np.testing.assert_array_equal, variables, expected)
 
 
 def test_restored_iterator_yields_the_batch_the_original_would_have(tmp_path):

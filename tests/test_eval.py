@@ -13,7 +13,7 @@ import pytest
 from configs import synthetic as synthetic_config
 from srh_jax import checkpoints
 from srh_jax import eval_lib
-from srh_jax import train_lib
+from srh_jax import train_step
 from srh_jax.data import datasets
 from srh_jax.data import io
 from srh_jax.models import srhnet
@@ -36,7 +36,7 @@ def _random_variables():
 def evaluation(tmp_path_factory):
   root = tmp_path_factory.mktemp("eval")
   variables = _random_variables()
-  state = train_lib.TrainState(step=np.int32(7), params=variables["params"],
+  state = train_step.TrainState(step=np.int32(7), params=variables["params"],
                                batch_stats=variables["batch_stats"],
                                opt_state=optax.sgd(0.1).init(variables["params"]))
   config = synthetic_config.get_config()
@@ -105,3 +105,29 @@ def test_image_indices_are_evenly_spaced_or_all():
 def test_unknown_aggregate_names_the_config_field():
   with pytest.raises(ValueError, match="eval_aggregate"):
     eval_lib.summarize(None, dataset="x", split="val", max_disp=16, aggregate="median")
+
+
+def test_a_variables_checkpoint_scores_as_the_training_checkpoint_it_holds(evaluation):
+  # The converted-release form of the same variables: the same metrics, no step.
+  config, out, summary = evaluation
+  checkpoints.save_variables(out.parent / "converted", _random_variables(),
+                             {"max_disp": 192, "aggregation": "srh"})
+  converted = eval_lib.evaluate_checkpoint(config, str(out.parent / "converted"),
+                                           str(out.parent / "out_converted"), progress=False)
+  assert converted["checkpoint_step"] is None
+  for key in ("epe", "bad1", "bad3", "d1", "noc/epe"):
+    assert converted[key] == summary[key]
+  config = config.copy_and_resolve_references()
+  config.model.aggregation = "cnn3d"
+  with pytest.raises(ValueError, match="aggregation 'srh' model but config.model.aggregation"):
+    eval_lib.evaluate_checkpoint(config, str(out.parent / "converted"), str(out.parent / "x"))
+
+
+def test_the_saved_config_is_the_training_run_s(evaluation):
+  config, out, _ = evaluation
+  saved = eval_lib.saved_config(str(out.parent / "run"))
+  assert saved.max_disp == MAX_DISP and saved.data.synthetic_width == WIDTH
+  assert saved.model.to_dict() == config.model.to_dict()
+  os.makedirs(out.parent / "empty", exist_ok=True)
+  with pytest.raises(ValueError, match="holds no saved config .*--config="):
+    eval_lib.saved_config(str(out.parent / "empty"))

@@ -4,6 +4,7 @@ import jax
 import numpy as np
 import pytest
 
+from srh_jax import checkpoints
 from srh_jax import export
 from srh_jax import inference
 
@@ -12,7 +13,7 @@ H, W, MAX_DISP = 200, 250, 16
 
 def test_round_trip(tmp_path, capsys):
   variables = inference.random_variables(0)
-  inference.save_variables(tmp_path / "ckpt", variables, {"max_disp": 192, "aggregation": "srh"})
+  checkpoints.save_variables(tmp_path / "ckpt", variables, {"max_disp": 192, "aggregation": "srh"})
   out = tmp_path / "srhnet.jax"
   export.main([str(out), "--checkpoint", str(tmp_path / "ckpt"), "--height", str(H), "--width",
                str(W), "--max_disp", str(MAX_DISP)])

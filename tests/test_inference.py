@@ -1,61 +1,19 @@
-"""Tests for srh_jax.inference: the predict command line, its checks and its writers.
+"""Tests for srh_jax/inference.py: the grid the model runs at, padding and cropping, layouts.
 
-The network runs with random weights at max_disp 16 on 200x250 images (padded to 256x256),
-one compiled function shared by every test; what is checked is the plumbing: file formats
-against each other and against hand-computed depth and 3D points, pairing, checks, errors.
+Random weights at max_disp 16 on 200x250 images (padded to 256x256): one compiled function,
+the one tests/test_cli.py runs too.
 """
 
-import os
-import subprocess
-import sys
-import warnings
-
-import cv2
 import jax
-import ml_collections
 import numpy as np
 import pytest
 
-from srh_jax import checkpoints
 from srh_jax import inference
-from srh_jax import visualize
-from srh_jax.data import io
+from srh_jax.data import transforms
+from srh_jax.models import srhnet
 
 H, W, MAX_DISP = 200, 250, 16
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _texture(seed, h=H + 40, w=W + 50):
-  """A blocky, slightly blurred colour texture: plenty of ORB corners."""
-  rng = np.random.default_rng(seed)
-  blocks = rng.integers(0, 256, (h // 8 + 1, w // 8 + 1, 3)).astype(np.uint8)
-  image = cv2.resize(blocks, (blocks.shape[1] * 8, blocks.shape[0] * 8),
-                     interpolation=cv2.INTER_NEAREST)
-  return cv2.GaussianBlur(image, (3, 3), 0)[:h, :w]
-
-
-def _pair(seed, dy=0, dx=3):
-  """(left, right) of size H x W: right(x, y) = left(x + dx, y + dy)."""
-  big = _texture(seed)
-  return big[20:20 + H, 20:20 + W], big[20 + dy:20 + dy + H, 20 + dx:20 + dx + W]
-
-
-def _write_rgb(path, image):
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  assert cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-
-
-def _read_ply(path):
-  """(header lines, structured vertex array) of a binary little-endian xyz + rgb PLY."""
-  data = path.read_bytes()
-  end = data.index(b"end_header\n") + len(b"end_header\n")
-  header = data[:end].decode("ascii").splitlines()
-  dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
-  return header, np.frombuffer(data[end:], dtype)
-
-
-def _run(args):
-  inference.main([str(a) for a in args] + ["--random_init", "0", "--max_disp", str(MAX_DISP)])
+OPTIONS = {"aggregation": "srh", "regression": "streaming"}
 
 
 def test_padded_size():
@@ -64,204 +22,45 @@ def test_padded_size():
   assert inference.padded_size(256, 512) == (256, 512)
 
 
-def test_vertical_misalignment():
-  left, right = _pair(0)
-  assert inference.vertical_misalignment(left, right) == pytest.approx(0.0, abs=0.25)
-  left, right = _pair(0, dy=4)
-  assert inference.vertical_misalignment(left, right) == pytest.approx(4.0, abs=0.25)
-  flat = np.full((H, W, 3), 128, np.uint8)
-  assert inference.vertical_misalignment(flat, flat) is None  # no features: no estimate
-
-
-def test_warn_if_unrectified():
-  with pytest.warns(UserWarning, match=r"pair7: .*unrectified.* 4\.00 px"):
-    inference.warn_if_unrectified(*_pair(1, dy=4), "pair7")
-  with warnings.catch_warnings():
-    warnings.simplefilter("error")
-    inference.warn_if_unrectified(*_pair(1), "pair7")
-    flat = np.full((H, W, 3), 128, np.uint8)
-    inference.warn_if_unrectified(flat, flat, "flat")  # too few matches: quiet
-
-
-def test_check_max_disp(capsys):
-  with pytest.raises(ValueError, match="multiple of 4.*got 30; try 32"):
-    inference.check_max_disp(30)
-  with pytest.raises(SystemExit):
-    inference.main(["l.png", "r.png", "--random_init", "0", "--max_disp", "30", "--pfm"])
-  assert "max_disp must be a positive multiple of 4" in capsys.readouterr().err
-
-
-def test_depth_from_disparity():
-  disparity = np.array([[10.0, 0.0], [-5.0, 30.0], [-10.0, -12.0]])
-  depth = inference.depth_from_disparity(disparity, focal=100.0, baseline=50.0, doffs=10.0)
-  # Z = 50 * 100 / (d + 10); d + doffs <= 0 has no depth.
-  np.testing.assert_allclose(depth, [[250.0, 500.0], [1000.0, 125.0], [np.inf, np.inf]])
-
-
-def test_point_cloud_and_ply(tmp_path):
-  depth = np.array([[2.0, np.inf, 4.0], [1.0, 3.0, 5.0]], np.float32)
-  image = np.arange(18, dtype=np.uint8).reshape(2, 3, 3)
-  points, colours = inference.point_cloud(depth, image, focal=2.0, cx=1.0, cy=0.5)
-  # X = (x - cx) Z / f, Y = (y - cy) Z / f, in row-major order, the inf pixel left out.
-  expected = [[-1.0, -0.5, 2.0], [2.0, -1.0, 4.0], [-0.5, 0.25, 1.0], [0.0, 0.75, 3.0],
-              [2.5, 1.25, 5.0]]
-  np.testing.assert_allclose(points, expected)
-  np.testing.assert_array_equal(colours, image.reshape(-1, 3)[[0, 2, 3, 4, 5]])
-  inference.write_ply(tmp_path / "c.ply", points, colours)
-  header, vertex = _read_ply(tmp_path / "c.ply")
-  assert header[:3] == ["ply", "format binary_little_endian 1.0", "element vertex 5"]
-  np.testing.assert_allclose(np.stack([vertex["x"], vertex["y"], vertex["z"]], -1), expected)
-  np.testing.assert_array_equal(np.stack([vertex["r"], vertex["g"], vertex["b"]], -1), colours)
-
-
-def test_find_pairs(tmp_path):
-  left, right = _pair(0)
-  for side, image in (("image_2", left), ("image_3", right)):
-    for name in ("000000_10.png", "000001_10.png"):
-      _write_rgb(tmp_path / side / name, image)
-  one = inference.find_pairs(str(tmp_path / "image_2/000001_10.png"),
-                             str(tmp_path / "image_3/000001_10.png"))
-  assert [p[2] for p in one] == ["000001_10"]
-  folders = inference.find_pairs(str(tmp_path / "image_2"), str(tmp_path / "image_3"))
-  assert [(os.path.basename(l), os.path.basename(r), n) for l, r, n in folders] == [
-      ("000000_10.png", "000000_10.png", "000000_10"),
-      ("000001_10.png", "000001_10.png", "000001_10")]
-  os.remove(tmp_path / "image_3/000001_10.png")
-  with pytest.raises(FileNotFoundError, match="000001_10.png"):
-    inference.find_pairs(str(tmp_path / "image_2"), str(tmp_path / "image_3"))
-  with pytest.raises(ValueError, match="matches 2 files but .* matches 1"):
-    inference.find_pairs(str(tmp_path / "image_2/*.png"), str(tmp_path / "image_3/*.png"))
-  with pytest.raises(FileNotFoundError, match="no images found"):
-    inference.find_pairs(str(tmp_path / "nothing/*.png"), str(tmp_path / "none/*.png"))
-
-
-def test_load_variables_errors(tmp_path):
-  with pytest.raises(FileNotFoundError, match="neither a variables checkpoint .* nor a training"):
-    inference.load_variables(tmp_path)
-  (tmp_path / "model.pth").write_bytes(b"")
-  with pytest.raises(FileNotFoundError, match="convert it with python -m srh_jax.convert_pytorch"):
-    inference.load_variables(tmp_path / "model.pth")
-  (tmp_path / "keep.txt").write_text("user data")
-  with pytest.raises(FileExistsError, match="not removing it"):
-    inference.save_variables(tmp_path, {"params": {}, "batch_stats": {}}, {}, overwrite=True)
-  assert (tmp_path / "keep.txt").exists()
-
-
-def test_load_variables_from_a_training_checkpoint(tmp_path):
+def test_random_variables_have_the_model_s_layout():
+  image = jax.ShapeDtypeStruct((1, 256, 256, 3), np.float32)
+  shapes = jax.eval_shape(srhnet.SRHNet().init, jax.random.key(0), image, image)
   variables = inference.random_variables(0)
-  state = {"step": np.int32(7), "params": variables["params"],
-           "batch_stats": variables["batch_stats"], "opt_state": {"mu": np.zeros(3, np.float32)}}
-  config = ml_collections.ConfigDict({"max_disp": 64, "model": {"aggregation": "srh"}})
-  ckpt = checkpoints.Checkpointer(tmp_path / "checkpoints")
-  ckpt.save(7, state, config, {"position": 7})
-  ckpt.close()
-  loaded, model_config = inference.load_variables(tmp_path)
-  assert model_config == {"max_disp": 64, "aggregation": "srh"}
-  assert jax.tree.structure(loaded) == jax.tree.structure(variables)
-  jax.tree.map(np.testing.assert_array_equal, loaded, variables)
+  assert jax.tree.structure(variables) == jax.tree.structure(shapes)
+  assert all(a.shape == b.shape and a.dtype == b.dtype
+             for a, b in zip(jax.tree.leaves(variables), jax.tree.leaves(shapes)))
+  # Running variances positive, as BatchNorm in inference mode needs.
+  variances = [v for path, v in jax.tree_util.tree_leaves_with_path(variables["batch_stats"])
+               if path[-1].key == "var"]
+  assert variances and all(float(v.min()) >= 1.0 for v in variances)
 
 
-def test_different_sizes_are_an_error(tmp_path):
-  left, right = _pair(0)
-  _write_rgb(tmp_path / "l.png", left)
-  _write_rgb(tmp_path / "r.png", right[:, :240])
-  with pytest.raises(ValueError, match=r"l.png is 250x200 but .*r.png is 240x200"):
-    _run([tmp_path / "l.png", tmp_path / "r.png", "--pfm", "--out", tmp_path])
-
-
-def test_errors_before_running(tmp_path):
-  left, right = _pair(0)
-  _write_rgb(tmp_path / "scene/im0.png", left)
-  _write_rgb(tmp_path / "scene/im1.png", right)
-  with pytest.raises(FileNotFoundError, match="scene/calib.txt"):
-    _run([tmp_path / "scene/im0.png", tmp_path / "scene/im1.png", "--depth", "--calib", "auto"])
-  with pytest.raises(SystemExit):
-    _run([tmp_path / "scene/im0.png", tmp_path / "scene/im1.png", "--ply"])
-  with pytest.raises(ValueError, match="disparities below 256 px but max_disp is 256"):
-    inference.main([str(tmp_path / "scene/im0.png"), str(tmp_path / "scene/im1.png"),
-                    "--random_init", "0", "--max_disp", "256", "--png"])
-
-
-def test_single_pair_outputs(tmp_path, capsys):
-  left, right = _pair(2)
-  _write_rgb(tmp_path / "in/left.png", left)
-  _write_rgb(tmp_path / "in/right.png", right)
-  out = tmp_path / "out"
-  _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--out", out, "--pfm", "--png",
-        "--npy", "--color", "--focal", 100, "--baseline", 50, "--depth", "--ply"])
-  disparity = np.load(out / "left.npy")
+def test_predict_pads_at_the_top_left_and_crops_back():
+  variables = inference.random_variables(0)
+  rng = np.random.default_rng(0)
+  left = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+  right = np.roll(left, -3, axis=1)
+  disparity = inference.predict(variables, left, right, max_disp=MAX_DISP, **OPTIONS)
   assert disparity.shape == (H, W) and disparity.dtype == np.float32
-  assert 0 <= disparity.min() and disparity.max() <= MAX_DISP
-  np.testing.assert_array_equal(io.read_pfm(out / "left.pfm"), disparity)
-  kitti, valid = io.read_kitti_disparity(out / "left.png")
-  assert valid.all()
-  np.testing.assert_allclose(kitti, disparity, atol=1 / 512 + 1e-6)
-  np.testing.assert_allclose(io.read_pfm(out / "left_depth.pfm"), 5000.0 / disparity, rtol=1e-5)
-  header, vertex = _read_ply(out / "left.ply")
-  assert f"element vertex {H * W}" in header
-  # Pixel (x=7, y=5): X = (x - cx) Z / f with the principal point at the image centre.
-  p = vertex[5 * W + 7]
-  z = 5000.0 / disparity[5, 7]
-  np.testing.assert_allclose([p["x"], p["y"], p["z"]],
-                             [(7 - (W - 1) / 2) * z / 100, (5 - (H - 1) / 2) * z / 100, z],
-                             rtol=1e-5)
-  assert (p["r"], p["g"], p["b"]) == tuple(left[5, 7])
-  assert cv2.imread(str(out / "left_color.png")).shape == (H, W, 3)
-  line = capsys.readouterr().out.strip().splitlines()[-1]
-  assert line.startswith(f"left: {W}x{H}, max_disp {MAX_DISP}, disparity "
-                         f"{disparity.min():.2f}..{disparity.max():.2f} px, ")
-  # An output never replaces an input image.
-  with pytest.raises(FileExistsError, match="is an input image"):
-    _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--out", tmp_path / "in", "--png"])
+  # The release's test-time padding, written out: zeros above and left of the standardised
+  # images up to 256x256, the disparity's bottom-right H x W kept.
+  pad = ((0, 0), (256 - H, 0), (256 - W, 0), (0, 0))
+  padded = [np.pad(transforms.standardize(x[None]), pad) for x in (left, right)]
+  full = inference._jitted_apply(max_disp=MAX_DISP, **OPTIONS)(variables, *padded)
+  np.testing.assert_array_equal(disparity, np.asarray(full)[0, 256 - H:, 256 - W:])
+  # A batch of one gives the same; a grey image is its three-channel copy.
+  batched = inference.predict(variables, left[None], right[None], max_disp=MAX_DISP, **OPTIONS)
+  np.testing.assert_array_equal(batched, disparity[None])
+  grey = inference.predict(variables, left[..., 0], right[..., 0], max_disp=MAX_DISP, **OPTIONS)
+  np.testing.assert_array_equal(grey, inference.predict(
+      variables, np.repeat(left[..., :1], 3, -1), np.repeat(right[..., :1], 3, -1),
+      max_disp=MAX_DISP, **OPTIONS))
 
 
-def _calib(path, focal, cx, cy, doffs, baseline):
-  path.write_text(f"cam0=[{focal} 0 {cx}; 0 {focal} {cy}; 0 0 1]\n"
-                  f"cam1=[{focal} 0 {cx + doffs}; 0 {focal} {cy}; 0 0 1]\n"
-                  f"doffs={doffs}\nbaseline={baseline}\nwidth={W}\nheight={H}\nndisp=64\n")
-
-
-def test_globs_calibration_and_folder_colour_scale(tmp_path):
-  scenes = {"Adirondack": (0, 1000.0, 10.0, 100.0), "Jadeplant": (3, 800.0, 20.0, 50.0)}
-  for scene, (seed, focal, doffs, baseline) in scenes.items():
-    left, right = _pair(seed)
-    _write_rgb(tmp_path / scene / "im0.png", left)
-    _write_rgb(tmp_path / scene / "im1.png", right)
-    _calib(tmp_path / scene / "calib.txt", focal, 120.5, 99.5, doffs, baseline)
-  out = tmp_path / "out"
-  with pytest.warns(UserWarning, match="Jadeplant/im0: .*unrectified"):
-    # Replacing one right view by a vertically shifted one must be noticed.
-    _write_rgb(tmp_path / "Jadeplant/im1.png", _pair(3, dy=3)[1])
-    _run([tmp_path / "*/im0.png", tmp_path / "*/im1.png", "--out", out, "--npy", "--depth",
-          "--ply", "--calib", "auto", "--color", "--color_scale", "folder"])
-  disparities = {}
-  for scene, (_, focal, doffs, baseline) in scenes.items():
-    disparity = disparities[scene] = np.load(out / scene / "im0.npy")
-    np.testing.assert_allclose(io.read_pfm(out / scene / "im0_depth.pfm"),
-                               baseline * focal / (disparity + doffs), rtol=1e-5)
-    _, vertex = _read_ply(out / scene / "im0.ply")
-    z = baseline * focal / (disparity[0, 0] + doffs)
-    np.testing.assert_allclose([vertex[0]["x"], vertex[0]["y"]],
-                               [-120.5 * z / focal, -99.5 * z / focal], rtol=1e-5)
-  # One scale for the folder: the same images as a fixed scale at the folder's largest
-  # disparity, whose pixel takes the top colour.
-  vmax = max(float(d.max()) for d in disparities.values())
-  with pytest.warns(UserWarning, match="Jadeplant/im0: .*unrectified"):
-    _run([tmp_path / "*/im0.png", tmp_path / "*/im1.png", "--out", tmp_path / "fixed",
-          "--color", "--color_scale", repr(vmax)])
-  top = visualize.colorize_disparity(np.ones((1, 1)), vmin=0, vmax=1)[0, 0]
-  for scene, disparity in disparities.items():
-    colour = cv2.cvtColor(cv2.imread(str(out / scene / "im0_color.png")), cv2.COLOR_BGR2RGB)
-    fixed = cv2.cvtColor(cv2.imread(str(tmp_path / "fixed" / scene / "im0_color.png")),
-                         cv2.COLOR_BGR2RGB)
-    np.testing.assert_array_equal(colour, fixed)
-    if disparity.max() == vmax:
-      np.testing.assert_array_equal(colour[np.unravel_index(disparity.argmax(), disparity.shape)],
-                                    top)
-
-
-def test_module_entry_point():
-  result = subprocess.run([sys.executable, "-m", "srh_jax.predict", "--help"], cwd=ROOT,
-                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": ROOT},
-                          timeout=120, check=True)
-  assert "usage: srh-predict" in result.stdout and "--max_disp" in result.stdout
+def test_bad_images_are_value_errors():
+  variables = inference.random_variables(0)
+  image = np.zeros((H, W, 3), np.uint8)
+  with pytest.raises(ValueError, match="differ in shape"):
+    inference.predict(variables, image, image[:, :-1], max_disp=MAX_DISP)
+  with pytest.raises(ValueError, match=r"left image must be .* got shape \(200, 250, 2\)"):
+    inference.predict(variables, image[..., :2], image[..., :2], max_disp=MAX_DISP)

@@ -18,6 +18,7 @@ import pytest
 from configs import synthetic
 from srh_jax import checkpoints
 from srh_jax import train_lib
+from srh_jax import train_step
 
 NUM_STEPS = 4
 
@@ -118,7 +119,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(reference_run, tmp_
   assert checkpoints.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 4
 
 
-def test_init_checkpoint_loads_the_variables_of_another_run(reference_run):
+def test_init_checkpoint_loads_the_variables_of_another_run(reference_run, tmp_path):
   _, reference_dir, final = reference_run
   mesh = train_lib.sharding.make_mesh()
   fresh = final.replace(params=jax.tree.map(np.zeros_like, final.params), step=np.int32(0))
@@ -130,6 +131,20 @@ def test_init_checkpoint_loads_the_variables_of_another_run(reference_run):
   other = fresh.replace(params={"other_model": fresh.params})
   with pytest.raises(ValueError, match="init_checkpoint"):
     train_lib._init_from_checkpoint(other, reference_dir, mesh)
+  # Converted release weights (a variables checkpoint) serve the same way.
+  checkpoints.save_variables(tmp_path / "converted",
+                             {"params": final.params, "batch_stats": final.batch_stats},
+                             {"max_disp": 16, "aggregation": "srh"})
+  state = train_lib._init_from_checkpoint(fresh, str(tmp_path / "converted"), mesh)
+  for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(final.params)):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_a_missing_init_checkpoint_is_named_before_any_model_work(tmp_path):
+  config = _tiny_config(num_samples=1)
+  config.init_checkpoint = str(tmp_path / "nowhere")
+  with pytest.raises(FileNotFoundError, match="config.init_checkpoint = .*nowhere.* does not"):
+    train_lib.check_config(config)
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -165,17 +180,17 @@ def test_programs_are_rebuilt_for_any_field_but_the_loop_s():
   # jax.jit compiles lazily: building Programs compiles nothing.
   mesh = train_lib.sharding.make_mesh()
   config = _tiny_config(num_samples=1)
-  programs = train_lib.make_programs(config, 10, mesh)
+  programs = train_step.make_programs(config, 10, mesh)
   loop = config.copy_and_resolve_references()
   loop.num_train_steps, loop.log_every_steps = 99, 7
-  assert train_lib.make_programs(loop, 10, mesh) is programs
-  assert train_lib.make_programs(config, 11, mesh) is not programs
+  assert train_step.make_programs(loop, 10, mesh) is programs
+  assert train_step.make_programs(config, 11, mesh) is not programs
   for edit in (lambda c: setattr(c, "adam_b2", 0.99), lambda c: setattr(c.model, "remat", "none"),
                lambda c: c.update({"new_knob": 1})):
     changed = config.copy_and_resolve_references()
     with changed.unlocked():
       edit(changed)
-    assert train_lib.make_programs(changed, 10, mesh) is not programs
+    assert train_step.make_programs(changed, 10, mesh) is not programs
 
 
 def test_missing_dataset_root_names_the_config_field(tmp_path):
@@ -189,7 +204,7 @@ def test_missing_dataset_root_names_the_config_field(tmp_path):
 def test_learning_rate_drops_at_the_configured_epoch():
   config = _tiny_config(num_samples=1)
   config.lr_drop_epochs = (400,)
-  schedule = train_lib.create_learning_rate_schedule(config, steps_per_epoch=60)
+  schedule = train_step.create_learning_rate_schedule(config, steps_per_epoch=60)
   np.testing.assert_allclose([schedule(0), schedule(23_999), schedule(24_000)],
                              [2e-3, 2e-3, 2e-4], rtol=1e-6)
 
@@ -197,7 +212,7 @@ def test_learning_rate_drops_at_the_configured_epoch():
 _TWO_DEVICE_SCRIPT = """
 import jax
 import numpy as np
-from srh_jax import sharding, train_lib
+from srh_jax import sharding, train_step
 from srh_jax.data import pipeline, synthetic, transforms
 from srh_jax.models import srhnet
 
@@ -213,7 +228,7 @@ batch = next(pipeline.make_train_iterator(dataset, batch_size=2, crop_size=(256,
 losses = []
 for devices in (jax.devices()[:1], jax.devices()):
   mesh = sharding.make_mesh(devices)
-  loss_fn = jax.jit(lambda variables, batch: train_lib.compute_loss(
+  loss_fn = jax.jit(lambda variables, batch: train_step.compute_loss(
       variables["params"], variables["batch_stats"], batch, model=model, max_disp=16,
       loss_weights=(0.4, 1.2))[0],
       in_shardings=(sharding.replicated(mesh), sharding.batch_sharding(mesh)))

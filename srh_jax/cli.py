@@ -1,0 +1,270 @@
+"""The command line `srh-predict` (`python -m srh_jax.cli`): disparity, depth and point
+clouds for rectified stereo pairs.
+
+  srh-predict left.png right.png --checkpoint converted/kitti --pfm --color
+  srh-predict 'MiddEval3/trainingQ/*/im0.png' 'MiddEval3/trainingQ/*/im1.png' \
+      --checkpoint converted/sceneflow --max_disp 256 --calib auto --depth --ply --out out/
+
+It writes disparity (PFM, KITTI PNG, .npy, colour PNG), depth (PFM) and coloured point
+clouds (PLY) for one pair, two folders or two glob patterns of pairs. This module owns the
+journey of the user's data: arguments -> pairs -> calibrations -> output paths (all checked
+before the model runs) -> weights (any format of `srh_jax.checkpoints.load_variables`) ->
+`srh_jax.predict` per pair -> files.
+"""
+
+import argparse
+import glob
+import os
+import time
+import warnings
+
+import cv2
+import numpy as np
+
+from srh_jax import checkpoints
+from srh_jax import geometry
+from srh_jax import inference
+from srh_jax import visualize
+from srh_jax.data import io
+from srh_jax.models import srhnet
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
+
+
+def vertical_misalignment(left, right, min_matches=20):
+  """Median vertical offset of ORB feature matches between two views, in pixels.
+
+  Args:
+    left, right: uint8 (H, W, 3) RGB images.
+    min_matches: fewer cross-checked matches than this give no estimate.
+
+  Returns:
+    float median |y_left - y_right| over the matches, or None when there are too few.
+  """
+  orb = cv2.ORB_create(nfeatures=2000)
+  found = [orb.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY),
+                                None) for image in (left, right)]
+  (keys_l, desc_l), (keys_r, desc_r) = found
+  if desc_l is None or desc_r is None:
+    return None
+  matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(desc_l, desc_r)
+  if len(matches) < min_matches:
+    return None
+  dy = [abs(keys_l[m.queryIdx].pt[1] - keys_r[m.trainIdx].pt[1]) for m in matches]
+  return float(np.median(dy))
+
+
+def warn_if_unrectified(left, right, name, threshold=1.0):
+  """Warns when the pair's matched features are vertically offset by more than threshold px."""
+  offset = vertical_misalignment(left, right)
+  if offset is not None and offset > threshold:
+    warnings.warn(
+        f"{name}: the pair looks unrectified: matched features have a median vertical offset "
+        f"of {offset:.2f} px (> {threshold:g} px); SRH-Net searches along rows only, so rectify "
+        "the images first", stacklevel=2)
+
+
+def find_pairs(left, right):
+  """Pairs the inputs of the command line.
+
+  Args:
+    left, right: two image files; two folders (pairs share a file name); or two glob
+      patterns (pairs in sorted order, e.g. 'scenes/*/im0.png' 'scenes/*/im1.png').
+
+  Returns:
+    list of (left path, right path, name), name the left path relative to the common
+    folder of the left images, without extension (outputs are named after it).
+  """
+  if os.path.isfile(left) and os.path.isfile(right):
+    return [(left, right, os.path.splitext(os.path.basename(left))[0])]
+  if os.path.isdir(left) and os.path.isdir(right):
+    names = sorted(n for n in os.listdir(left) if n.lower().endswith(IMAGE_EXTENSIONS))
+    missing = [n for n in names if not os.path.isfile(os.path.join(right, n))]
+    if missing:
+      raise FileNotFoundError(f"{right} lacks the right images of {missing}")
+    lefts = [os.path.join(left, n) for n in names]
+    rights = [os.path.join(right, n) for n in names]
+  else:
+    lefts, rights = sorted(glob.glob(left)), sorted(glob.glob(right))
+    if len(lefts) != len(rights):
+      raise ValueError(f"{left!r} matches {len(lefts)} files but {right!r} matches "
+                       f"{len(rights)}; pairs are formed in sorted order, so the counts must agree")
+  if not lefts:
+    raise FileNotFoundError(f"no images found for {left!r} (a file, a folder or a glob pattern)")
+  root = os.path.commonpath([os.path.dirname(os.path.abspath(p)) for p in lefts])
+  return [(l, r, os.path.splitext(os.path.relpath(os.path.abspath(l), root))[0])
+          for l, r in zip(lefts, rights)]
+
+
+def _parse_args(argv):
+  parser = argparse.ArgumentParser(
+      prog="srh-predict", description="SRH-Net disparity (and depth) for rectified stereo pairs.",
+      epilog="Outputs go to OUT/NAME*, NAME the left image's path relative to the common folder "
+      "of the left images, without extension. Depth and points are in the baseline's unit "
+      "(millimetres for calib.txt). Pairs whose features are vertically offset by more than "
+      "1 px get a warning. The first pair of each size includes compilation time.")
+  parser.add_argument("left", help="left image, folder of left images, or glob pattern")
+  parser.add_argument("right", help="right image, folder of right images, or glob pattern")
+  weights = parser.add_mutually_exclusive_group(required=True)
+  weights.add_argument("--checkpoint", help="a training run's workdir or checkpoint folder, a "
+                       "variables checkpoint (python -m srh_jax.checkpoints converts a .pth), "
+                       "or a released PyTorch .pth file (needs torch)")
+  weights.add_argument("--random_init", type=int, metavar="SEED",
+                       help="random weights: for timing and memory checks only")
+  parser.add_argument("--max_disp", type=int,
+                      help="disparity range at test time, a multiple of 4 (default: the "
+                      "checkpoint's training value, else 192); memory does not grow with it")
+  parser.add_argument("--out", default=".", help="output folder (default: the current one)")
+  parser.add_argument("--pfm", action="store_true", help="write NAME.pfm (disparity)")
+  parser.add_argument("--png", action="store_true",
+                      help="write NAME.png (disparity as KITTI 16-bit PNG, value = 256 d)")
+  parser.add_argument("--npy", action="store_true", help="write NAME.npy (float32 disparity)")
+  parser.add_argument("--color", action="store_true", help="write NAME_color.png")
+  parser.add_argument("--color_scale", default="pair",
+                      help="top of the colour scale: 'pair' (each pair's largest disparity), "
+                      "'folder' (the largest over all pairs) or a number of pixels")
+  parser.add_argument("--calib", help="Middlebury/ETH3D calib.txt for every pair, or 'auto' "
+                      "for the calib.txt beside each left image")
+  parser.add_argument("--focal", type=float, help="focal length in pixels (instead of --calib)")
+  parser.add_argument("--baseline", type=float,
+                      help="baseline (instead of --calib); depth comes out in its units")
+  parser.add_argument("--doffs", type=float, default=0.0,
+                      help="principal point x-offset of the right camera, px (with --focal)")
+  parser.add_argument("--depth", action="store_true", help="write NAME_depth.pfm")
+  parser.add_argument("--ply", action="store_true", help="write NAME.ply (coloured points)")
+  parser.add_argument("--regression", default="streaming", choices=("streaming", "volume"),
+                      help="'streaming' (default) keeps memory flat in max_disp; 'volume' is "
+                      "the release's form, same result")
+  args = parser.parse_args(argv)
+  if args.color_scale not in ("pair", "folder"):
+    try:
+      args.color_scale = float(args.color_scale)
+    except ValueError:
+      parser.error(f"--color_scale must be 'pair', 'folder' or a number, got {args.color_scale!r}")
+  if (args.focal is None) != (args.baseline is None):
+    parser.error("--focal and --baseline go together")
+  if args.calib and args.focal is not None:
+    parser.error("give --calib or --focal/--baseline, not both")
+  if (args.depth or args.ply) and not (args.calib or args.focal is not None):
+    parser.error("--depth and --ply need the calibration: --calib, or --focal and --baseline")
+  if not (args.pfm or args.png or args.npy or args.color or args.depth or args.ply):
+    parser.error("nothing to write: choose outputs among --pfm --png --npy --color --depth --ply")
+  if args.max_disp is not None:
+    try:
+      srhnet.check_max_disp(args.max_disp, "--max_disp")
+    except ValueError as e:
+      parser.error(str(e))
+  return args
+
+
+def _load_weights(args):
+  """(variables, model_config) from --checkpoint or --random_init."""
+  if args.random_init is not None:
+    return inference.random_variables(args.random_init), {"aggregation": "srh"}
+  return checkpoints.load_variables(args.checkpoint)
+
+
+def _calibrations(args, pairs):
+  """{left path: (focal, baseline, doffs, cx, cy)}, read before any pair runs.
+
+  With --focal and --baseline the principal point is None: the image centre.
+  """
+  if not (args.depth or args.ply):
+    return {}
+  calibrations = {}
+  for left_path, _, _ in pairs:
+    if args.focal is not None:
+      calibrations[left_path] = (args.focal, args.baseline, args.doffs, None, None)
+      continue
+    calib = io.read_calib(os.path.join(os.path.dirname(left_path), "calib.txt")
+                          if args.calib == "auto" else args.calib)
+    calibrations[left_path] = (calib["focal_length"], calib["baseline"], calib["doffs"],
+                               *geometry.principal_point(calib))
+  return calibrations
+
+
+def _outputs(args, pairs):
+  """{left path: {suffix: output path}} of every file the run writes; raises FileExistsError
+  before anything runs if one of them is an input image."""
+  suffixes = [suffix for wanted, suffix in (
+      (args.pfm, ".pfm"), (args.png, ".png"), (args.npy, ".npy"), (args.depth, "_depth.pfm"),
+      (args.ply, ".ply"), (args.color, "_color.png")) if wanted]
+  inputs = {os.path.abspath(p) for pair in pairs for p in pair[:2]}
+  outputs = {}
+  for left_path, _, name in pairs:
+    outputs[left_path] = {s: os.path.join(args.out, name) + s for s in suffixes}
+    for path in outputs[left_path].values():
+      if os.path.abspath(path) in inputs:
+        raise FileExistsError(f"{path} is an input image; choose another --out")
+  return outputs
+
+
+def main(argv=None):
+  """Runs the command line (`srh-predict --help`); argv defaults to sys.argv[1:]."""
+  args = _parse_args(argv)
+  pairs = find_pairs(args.left, args.right)
+  calibrations = _calibrations(args, pairs)
+  outputs = _outputs(args, pairs)
+  variables, model_config = _load_weights(args)
+  max_disp = args.max_disp or model_config.get("max_disp", 192)
+  if args.png and max_disp >= 256:
+    raise ValueError(f"--png (KITTI 16-bit, d * 256) holds disparities below 256 px but max_disp "
+                     f"is {max_disp}; use --pfm or --npy")
+  # With a folder-wide colour scale the colour images wait for the last pair.
+  folder_colors = {}
+  seen_sizes = set()
+  for left_path, right_path, name in pairs:
+    left, right = io.read_image(left_path), io.read_image(right_path)
+    if left.shape != right.shape:
+      raise ValueError(f"{left_path} is {left.shape[1]}x{left.shape[0]} but {right_path} is "
+                       f"{right.shape[1]}x{right.shape[0]}: a rectified pair has one size")
+    warn_if_unrectified(left, right, name)
+    h, w, _ = left.shape
+    start = time.perf_counter()
+    disparity = inference.predict(variables, left, right, max_disp=max_disp,
+                        aggregation=model_config.get("aggregation", "srh"),
+                        regression=args.regression)
+    seconds = time.perf_counter() - start
+    size = inference.padded_size(h, w)
+    note = "" if size in seen_sizes else " (first pair of this size: includes compilation)"
+    seen_sizes.add(size)
+
+    output = outputs[left_path]
+    os.makedirs(os.path.dirname(os.path.abspath(os.path.join(args.out, name))), exist_ok=True)
+    if args.pfm:
+      io.write_pfm(output[".pfm"], disparity)
+    if args.png:
+      io.write_kitti_disparity(output[".png"], disparity)
+    if args.npy:
+      np.save(output[".npy"], disparity)
+    if left_path in calibrations:
+      focal, baseline, doffs, cx, cy = calibrations[left_path]
+      if cx is None:
+        cx, cy = (w - 1) / 2, (h - 1) / 2
+      depth = geometry.depth_from_disparity(disparity, focal, baseline, doffs)
+      if args.depth:
+        io.write_pfm(output["_depth.pfm"], depth)
+      if args.ply:
+        geometry.write_ply(output[".ply"], *geometry.point_cloud(depth, left, focal, cx, cy))
+    if args.color and args.color_scale == "folder":
+      folder_colors[output["_color.png"]] = disparity
+    elif args.color:
+      vmax = disparity.max() if args.color_scale == "pair" else args.color_scale
+      _write_color(output["_color.png"], disparity, vmax)
+    print(f"{name}: {w}x{h}, max_disp {max_disp}, disparity {disparity.min():.2f}.."
+          f"{disparity.max():.2f} px, {seconds:.2f} s{note}", flush=True)
+  if folder_colors:
+    vmax = max(d.max() for d in folder_colors.values())
+    for path, disparity in folder_colors.items():
+      _write_color(path, disparity, vmax)
+
+
+def _write_color(path, disparity, vmax):
+  """Writes (H, W) disparity as a colour-mapped PNG whose scale spans [0, vmax]."""
+  rgb = visualize.colorize_disparity(disparity, vmin=0.0, vmax=float(vmax))
+  if not cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+    raise OSError(f"could not write {path}")
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,69 @@
+"""Geometry of a rectified pair: depth from disparity, coloured point clouds, PLY files.
+
+  depth = geometry.depth_from_disparity(disparity, focal, baseline, doffs)
+  points, colours = geometry.point_cloud(depth, left_rgb, focal, cx, cy)
+  geometry.write_ply("scene.ply", points, colours)
+"""
+
+import numpy as np
+
+
+def depth_from_disparity(disparity, focal, baseline, doffs=0.0):
+  """Depth Z = baseline * focal / (disparity + doffs), in the units of baseline.
+
+  Args:
+    disparity: (H, W) disparity in pixels.
+    focal: focal length in pixels.
+    baseline: camera baseline (Middlebury and ETH3D calib.txt: millimetres).
+    doffs: x-difference of the principal points (Middlebury), pixels.
+
+  Returns:
+    float32 (H, W) depth; +inf where disparity + doffs <= 0.
+  """
+  denominator = np.asarray(disparity, np.float64) + doffs
+  with np.errstate(divide="ignore"):
+    depth = np.where(denominator > 0, baseline * focal / np.maximum(denominator, 1e-30), np.inf)
+  return depth.astype(np.float32)
+
+
+def point_cloud(depth, image, focal, cx, cy):
+  """Back-projects a depth map to coloured 3D points in the left camera's frame.
+
+  Args:
+    depth: (H, W) depth, +inf (or non-finite) where unknown.
+    image: uint8 (H, W, 3) RGB colours.
+    focal: focal length in pixels.
+    cx, cy: principal point in pixels.
+
+  Returns:
+    (points float32 (N, 3) as X right, Y down, Z forward; colours uint8 (N, 3)).
+  """
+  h, w = depth.shape
+  y, x = np.mgrid[0:h, 0:w]
+  keep = np.isfinite(depth)
+  z = depth[keep]
+  points = np.stack([(x[keep] - cx) * z / focal, (y[keep] - cy) * z / focal, z], axis=-1)
+  return points.astype(np.float32), image[keep]
+
+
+def write_ply(path, points, colours):
+  """Writes a binary little-endian PLY point cloud with float xyz and uchar rgb."""
+  vertex = np.empty(len(points), [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
+                                  ("green", "u1"), ("blue", "u1")])
+  for j, axis in enumerate("xyz"):
+    vertex[axis] = points[:, j]
+  for j, channel in enumerate(("red", "green", "blue")):
+    vertex[channel] = colours[:, j]
+  header = ("ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {len(points)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+  with open(path, "wb") as f:
+    f.write(header.encode("ascii"))
+    f.write(vertex.tobytes())
+
+
+def principal_point(calib):
+  """(cx, cy) from a calib.txt's cam0=[f 0 cx; 0 f cy; 0 0 1]."""
+  cam0 = [float(v) for v in calib["cam0"].strip("[]").replace(";", " ").split()]
+  return cam0[2], cam0[5]

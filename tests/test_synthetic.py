@@ -55,19 +55,38 @@ def test_shapes_dtypes_and_disparity_range(style, height, width, max_disp):
     assert sample["disparity"].min() >= 0 and sample["disparity"].max() < max_disp
 
 
+def _uniform(ids):
+  """bool (H, W): the pixel and its 8 neighbours show the same surface (edges replicated)."""
+  padded = np.pad(ids, 1, mode="edge")
+  height, width = ids.shape
+  return np.all([
+      padded[1 + dy:1 + dy + height, 1 + dx:1 + dx + width] == ids
+      for dy in (-1, 0, 1)
+      for dx in (-1, 0, 1)
+  ], axis=0)
+
+
 @pytest.mark.parametrize("style", synthetic.STYLES)
 def test_integer_mode_right_view_matches_left_exactly_on_non_occluded_pixels(style):
-  height, width = 80, 144
+  height, width, max_disp = 80, 144, 48
+  rows = np.arange(height)[:, None]
   for index in range(5):
-    sample = synthetic.generate(7, index, height, width, 48, style=style, integer_disparity=True,
-                                photometry_effects=False)
-    disparity, nocc = sample["disparity"], sample["nocc"]
+    scene = synthetic.render(np.random.default_rng(index), layouts.LAYOUTS[style],
+                             textures.STYLES[style], height, width, max_disp, integer=True)
+    disparity = scene["disparity"]
     np.testing.assert_array_equal(disparity, np.round(disparity))
     x_right = np.arange(width)[None, :] - disparity.astype(int)
-    assert nocc.mean() > 0.3
-    rows = np.arange(height)[:, None]
-    warped = sample["right"][rows, np.clip(x_right, 0, width - 1)]
-    np.testing.assert_array_equal(warped[nocc], sample["left"][nocc])
+    at = np.clip(x_right, 0, width - 1)
+    seen = (x_right >= 0) & (scene["layer_right"][rows, at] == scene["layer_left"])
+    # Away from edges, where anti-aliasing blends in whatever lies behind in each view.
+    interior = seen & _uniform(scene["layer_left"]) & _uniform(scene["layer_right"])[rows, at]
+    assert interior.mean() > 0.25
+    np.testing.assert_array_equal(scene["right"][rows, at][interior], scene["left"][interior])
+
+
+def test_integer_mode_of_generate_has_integer_disparities():
+  sample = synthetic.generate(7, 0, 48, 64, 32, integer_disparity=True)
+  np.testing.assert_array_equal(sample["disparity"], np.round(sample["disparity"]))
 
 
 @pytest.mark.parametrize("style", synthetic.STYLES)
@@ -192,20 +211,25 @@ def test_photographs_load_as_float32_once():
 
 def test_photometry_leaves_ground_truth_unchanged_and_differs_between_views():
   height, width = 64, 96
-  differences = []
+  rows = np.arange(height)[:, None]
+
+  def mismatch(sample):
+    """Mean |left - right warped by the ground truth| over non-occluded pixels."""
+    x_right = np.arange(width)[None, :] - sample["disparity"].astype(int)
+    warped = sample["right"][rows, np.clip(x_right, 0, width - 1)].astype(float)
+    return np.abs(warped - sample["left"])[sample["nocc"]].mean()
+
+  raised = 0
   for index in range(4):
     effects = synthetic.generate(2, index, height, width, 32, integer_disparity=True)
     clean = synthetic.generate(2, index, height, width, 32, integer_disparity=True,
                                photometry_effects=False)
     np.testing.assert_array_equal(effects["disparity"], clean["disparity"])
     np.testing.assert_array_equal(effects["nocc"], clean["nocc"])
-    # Without effects the right view copies the left on non-occluded pixels; with them it doesn't.
-    x_right = np.arange(width)[None, :] - effects["disparity"].astype(int)
-    warped = effects["right"][np.arange(height)[:, None], np.clip(x_right, 0, width - 1)]
-    nocc = effects["nocc"]
-    differences.append(np.abs(warped[nocc].astype(float) - effects["left"][nocc]).mean())
+    # Clean views differ only at anti-aliased edges; the camera effects differ everywhere.
+    raised += mismatch(effects) > mismatch(clean) + 2.0
   # A few percent of pairs are clean by design; most are not.
-  assert sum(d > 0.5 for d in differences) >= 3, differences
+  assert raised >= 3
 
 
 def test_dataset_sequence():

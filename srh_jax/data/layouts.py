@@ -243,7 +243,8 @@ def random_layers(rng, layout, height, width, max_disp, integer):
       exact copy of the left on non-occluded pixels.
 
   Returns:
-    list of Layer; the first covers the whole canvas.
+    list of Layer: the background (covering the whole canvas), a wall, the ground, then the
+    objects from far to near.
   """
   canvas_width = width + int(np.ceil(max_disp))
   low, high = MARGIN, layout.background_max * max_disp
@@ -266,8 +267,11 @@ def random_layers(rng, layout, height, width, max_disp, integer):
     ground = _ground(rng, layout, height, canvas_width, max_disp, integer)
     if ground is not None:
       layers.append(ground)
+  objects = []
   for _ in range(rng.integers(*layout.objects)):
     layer = _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
     if layer is not None:
-      layers.append(layer)
-  return layers
+      objects.append(layer)
+  # Far to near (painter's order), so that anti-aliased edges blend over what lies behind them.
+  objects.sort(key=lambda layer: float(layer.disparity[layer.mask].mean()))
+  return layers + objects

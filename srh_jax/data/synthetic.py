@@ -139,15 +139,27 @@ def _rows(height, width):
   return np.repeat(np.arange(height, dtype=np.float32)[:, None], width, axis=1)
 
 
-def _composite(view, box, mask, disparity, colour, layer):
-  """z-buffer update of one view's (zbuffer, image, ids) over box (x0, x1, y0, y1)."""
+def _composite(view, box, coverage, disparity, colour, layer):
+  """z-buffer update of one view's (zbuffer, image, ids) over box (x0, x1, y0, y1).
+
+  Where the layer is nearer than what the view shows, its colour is blended in by its coverage
+  (anti-aliased edges; exact where the coverage is 1); it takes the pixel's depth and id where
+  the coverage is at least 1/2.
+  """
   x0, x1, y0, y1 = box
   zbuffer, image, ids = view
-  nearer = (mask & (disparity > zbuffer[y0:y1, x0:x1])).view(np.uint8)
+  nearer = disparity > zbuffer[y0:y1, x0:x1]
   # cv2.copyTo writes into the views in place, several times faster than np.copyto(where=).
-  cv2.copyTo(np.ascontiguousarray(disparity, np.float32), nearer, zbuffer[y0:y1, x0:x1])
-  cv2.copyTo(np.ascontiguousarray(colour), nearer, image[y0:y1, x0:x1])
-  cv2.copyTo(np.full(nearer.shape, layer, np.int16), nearer, ids[y0:y1, x0:x1])
+  cv2.copyTo(np.ascontiguousarray(colour), (nearer & (coverage >= 1)).view(np.uint8),
+             image[y0:y1, x0:x1])
+  edge = np.nonzero(nearer & (coverage > 0) & (coverage < 1))
+  if edge[0].size:
+    region = image[y0:y1, x0:x1]
+    alpha = coverage[edge][:, None]
+    region[edge] = alpha * colour[edge] + (1 - alpha) * region[edge]
+  solid = (nearer & (coverage >= 0.5)).view(np.uint8)
+  cv2.copyTo(np.ascontiguousarray(disparity, np.float32), solid, zbuffer[y0:y1, x0:x1])
+  cv2.copyTo(np.full(solid.shape, layer, np.int16), solid, ids[y0:y1, x0:x1])
 
 
 def render(rng, layout, texture_style, height, width, max_disp, integer):
@@ -174,30 +186,35 @@ def render(rng, layout, texture_style, height, width, max_disp, integer):
     texture = _layer_texture(rng, texture_style, layer)
     if index > 0 and layer.horizon is None:
       texture = _shade(rng, texture, layer.disparity)
-    # Both views sample the texture at fractional columns, the left one at a random offset of
-    # the layer (in 1/32 px, cv2.remap's step, so integer scenes stay exact): otherwise only the
-    # right view would be smoothed by interpolation, a difference no real pair has.
+    # Both views sample texture and coverage at fractional columns, the left one at a random
+    # offset of the layer (in 1/32 px, cv2.remap's step, so integer scenes stay exact): otherwise
+    # only the right view would be smoothed by interpolation and have soft edges, a difference
+    # no real pair has. Rows are sampled at whole pixels, so a 1 px wire stays solid somewhere.
     offset = np.float32(rng.integers(32) / 32)
+    mask = layer.mask.astype(np.float32)
+
+    def sample(columns, rows):
+      """(texture, coverage) of the layer at box columns + offset, rows; each cv2.remap'ed."""
+      return tuple(
+          cv2.remap(image, columns + offset, rows, cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE) for image in (texture, mask))
+
     if x0 < width:
       end = min(x1, width) - x0
-      columns = np.arange(end, dtype=np.float32)[None, :] + offset
-      colour = cv2.remap(texture, np.repeat(columns, y1 - y0, axis=0), _rows(y1 - y0, end),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-      _composite(views[0], (x0, x0 + end, y0, y1), layer.mask[:, :end], layer.disparity[:, :end],
-                 colour, index)
+      columns = np.repeat(np.arange(end, dtype=np.float32)[None, :], y1 - y0, axis=0)
+      colour, coverage = sample(columns, _rows(y1 - y0, end))
+      _composite(views[0], (x0, x0 + end, y0, y1), coverage, layer.disparity[:, :end], colour,
+                 index)
     inverse = right_view_coordinates(layer.disparity, x0, width)
     if inverse is None:
       continue
     u0, position, inside = inverse
-    rows = _rows(y1 - y0, position.shape[1])
-    colour = cv2.remap(texture, position + offset, rows, cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE)
-    coverage = cv2.remap(layer.mask.view(np.uint8), position, rows, cv2.INTER_NEAREST)
+    colour, coverage = sample(position, _rows(y1 - y0, position.shape[1]))
     # The point at box column p is seen at u = x0 + p - D, so its disparity is x0 + p - u: exact,
     # where sampling D with cv2.remap would round p to 1/32 px.
     disparity = position + np.float32(x0 - u0) - np.arange(position.shape[1], dtype=np.float32)
-    _composite(views[1], (u0, u0 + position.shape[1], y0, y1), inside & coverage.view(bool),
-               disparity, colour, index)
+    _composite(views[1], (u0, u0 + position.shape[1], y0, y1),
+               np.where(inside, coverage, np.float32(0)), disparity, colour, index)
   (disparity, left, layer_left), (disparity_right, right, layer_right) = views
   return {
       "left": left,

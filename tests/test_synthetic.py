@@ -56,8 +56,9 @@ def test_shapes_dtypes_and_disparity_range(style, height, width, max_disp):
 
 
 def _uniform(ids):
-  """bool (H, W): the pixel and its 8 neighbours show the same surface (edges replicated)."""
-  padded = np.pad(ids, 1, mode="edge")
+  """bool (H, W): the pixel and its 8 neighbours show the same surface; False at the frame's
+  border, beyond which a surface's edge may lie."""
+  padded = np.pad(ids, 1, constant_values=-2)
   height, width = ids.shape
   return np.all([
       padded[1 + dy:1 + dy + height, 1 + dx:1 + dx + width] == ids

@@ -36,7 +36,8 @@ class Layout:
 
   Attributes:
     fields: (kind, weight) pairs; kinds: "plane", "dome", "cylinder", "saddle", "wave".
-    shapes: (kind, weight) pairs; kinds: shapes.KINDS.
+    shapes: (kind, weight) pairs; kinds: shapes.KINDS and "cuboid" (a box with its side and
+      top faces; a flat box in integer scenes).
     objects: (low, high) number of objects, high exclusive.
     ground_probability: chance of a ground plane.
     horizon: (low, high) horizon row as a fraction of the height.
@@ -57,9 +58,9 @@ class Layout:
 LAYOUTS = {
     "train":
         Layout(fields=(("plane", 3.0), ("dome", 1.0), ("cylinder", 1.0)),
-               shapes=(("polygon", 3.0), ("ellipse", 2.0), ("box", 2.0), ("pole", 1.0),
-                       ("wire", 0.7), ("fence", 0.6), ("ring", 0.6), ("frame", 0.5),
-                       ("cutout", 0.7)),
+               shapes=(("polygon", 3.0), ("ellipse", 2.0), ("box", 1.0), ("cuboid", 2.0),
+                       ("pole", 1.0), ("wire", 0.7), ("fence", 0.6), ("ring", 0.6),
+                       ("frame", 0.5), ("cutout", 0.7)),
                objects=(6, 18),
                ground_probability=0.6,
                horizon=(0.25, 0.65),
@@ -183,8 +184,54 @@ def _wall(rng, background, height, width, canvas_width, max_disp):
                                                     max_disp - MARGIN))
 
 
+def _placed(mask, origin, canvas_width, height):
+  """(box, bool mask) of a mask with its pixel (0, 0) at canvas point origin, clipped to the
+  canvas; None if nothing of it is left."""
+  x0, y0 = int(np.floor(origin[0])), int(np.floor(origin[1]))
+  x1, y1 = x0 + mask.shape[1], y0 + mask.shape[0]
+  cx0, cx1, cy0, cy1 = max(x0, 0), min(x1, canvas_width), max(y0, 0), min(y1, height)
+  if cx0 >= cx1 or cy0 >= cy1:
+    return None
+  mask = mask[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0].astype(bool)
+  return ((cx0, cx1, cy0, cy1), mask) if mask.any() else None
+
+
+def _grid(box):
+  x0, x1, y0, y1 = box
+  return (np.arange(x0, x1, dtype=np.float64)[None, :], np.arange(y0, y1,
+                                                                   dtype=np.float64)[:, None])
+
+
+def _cuboid(rng, front, size, anchor, standing, canvas_width, height, low, high):
+  """A box seen obliquely: its front face at disparity `front`, and its side and top faces
+  receding from the shared edges (the three fields agree along them)."""
+  w, h = size * rng.uniform(0.6, 1.6, 2)
+  dx = rng.uniform(0.15, 0.6) * w * rng.choice([-1.0, 1.0])  # > 0: the right side is seen
+  dy = rng.uniform(0.1, 0.5) * h  # the top is seen from above
+  front = float(np.clip(front, low, high))
+  drop = min(rng.uniform(0.05, MAX_DX) * abs(dx), front - low)  # disparity lost to the back
+  xa, ya = anchor[0] - w / 2, anchor[1] - (h if standing else h / 2)
+  edge = xa + w if dx > 0 else xa
+  faces = [
+      (np.array([[xa, ya], [xa + w, ya], [xa + w, ya + h], [xa, ya + h]]),
+       lambda xs, ys: front + 0 * xs + 0 * ys),
+      (np.array([[edge, ya], [edge + dx, ya - dy], [edge + dx, ya + h - dy], [edge, ya + h]]),
+       lambda xs, ys: front - drop * np.abs(xs - edge) / abs(dx) + 0 * ys),
+      (np.array([[xa, ya], [xa + w, ya], [xa + w + dx, ya - dy], [xa + dx, ya - dy]]),
+       lambda xs, ys: front + drop * (ys - ya) / dy + 0 * xs),
+  ]
+  layers = []
+  for outline, field in faces:
+    placed = _placed(*shapes.fill(outline, 1), canvas_width, height)
+    if placed is not None:
+      box, mask = placed
+      disparity = np.clip(field(*_grid(box)), low, high).astype(np.float32)
+      layers.append(Layer(box, mask, disparity))
+  return layers
+
+
 def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer):
-  """One object layer, or None if it falls outside the canvas."""
+  """The layers of one object (none if it falls outside the canvas)."""
   low, high = MARGIN, max_disp - MARGIN
   kind = _choose(rng, layout.shapes)
   standing = ground is not None and rng.random() < layout.standing_probability
@@ -198,36 +245,32 @@ def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
   # Nearer objects look larger, as in a real scene.
   size = (np.exp(rng.uniform(np.log(0.03), np.log(0.3))) * np.sqrt(height * width) *
           (0.5 + target / max_disp))
-  mask, corner = shapes.draw(kind, rng, size, height, width)
   x_anchor = rng.uniform(-0.1 * width, width + 0.5 * target)
+  centre = (x_anchor, y_b if standing else rng.uniform(-0.1 * height, 1.1 * height))
+  if kind == "cuboid":
+    if not integer:  # its slanted faces would fold when rounded to integers
+      return _cuboid(rng, target, size, centre, standing, canvas_width, height, low, high)
+    kind = "box"
+  mask, corner = shapes.draw(kind, rng, size, height, width)
+  origin = np.array(centre) + corner
   if standing:
-    origin = np.array([x_anchor, y_b]) + corner - [0, corner[1] + mask.shape[0]]
-    centre = (x_anchor, y_b)
-  else:
-    y_anchor = rng.uniform(-0.1 * height, 1.1 * height)
-    origin = np.array([x_anchor, y_anchor]) + corner
-    centre = (x_anchor, y_anchor)
-  x0, y0 = int(np.floor(origin[0])), int(np.floor(origin[1]))
-  x1, y1 = x0 + mask.shape[1], y0 + mask.shape[0]
-  cx0, cx1, cy0, cy1 = max(x0, 0), min(x1, canvas_width), max(y0, 0), min(y1, height)
-  if cx0 >= cx1 or cy0 >= cy1:
-    return None
-  mask = mask[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0].astype(bool)
-  if not mask.any():
-    return None
+    origin[1] -= corner[1] + mask.shape[0]
+  placed = _placed(mask, origin, canvas_width, height)
+  if placed is None:
+    return []
+  box, mask = placed
   if integer:
     field = np.full(mask.shape, float(np.clip(np.round(target), np.ceil(low), np.floor(high))),
                     np.float32)
   else:
-    xs = np.arange(cx0, cx1, dtype=np.float64)[None, :]
-    ys = np.arange(cy0, cy1, dtype=np.float64)[:, None]
+    xs, ys = _grid(box)
     variation = np.broadcast_to(
         _variation(_choose(rng, layout.fields), rng, xs, ys, centre, size), mask.shape)
     if standing:
       # Upright in the world: constant along image columns, as its bottom row.
       variation = np.broadcast_to(variation[-1:], mask.shape)
     field = fit_field(variation, mask, target, low, high)
-  return Layer((cx0, cx1, cy0, cy1), mask, field)
+  return [Layer(box, mask, field)]
 
 
 def random_layers(rng, layout, height, width, max_disp, integer):
@@ -269,9 +312,7 @@ def random_layers(rng, layout, height, width, max_disp, integer):
       layers.append(ground)
   objects = []
   for _ in range(rng.integers(*layout.objects)):
-    layer = _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
-    if layer is not None:
-      objects.append(layer)
+    objects += _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
   # Far to near (painter's order), so that anti-aliased edges blend over what lies behind them.
   objects.sort(key=lambda layer: float(layer.disparity[layer.mask].mean()))
   return layers + objects

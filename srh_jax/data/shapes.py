@@ -80,7 +80,7 @@ def draw(kind, rng, size, height, width):
       centre = rng.uniform(-0.4, 0.4, 2) * size
       radius = rng.uniform(0.06, 0.25) * size
       holes.append(centre + radius * np.stack([np.cos(angles), np.sin(angles)], -1))
-  mask, offset = _fill(outline, 1)
+  mask, offset = fill(outline, 1)
   for hole in holes:
     cv2.fillPoly(mask, [_fixed(hole - offset)], 0, lineType=cv2.LINE_8, shift=_SHIFT)
   return mask, offset
@@ -97,7 +97,13 @@ def _bounds(points, pad):
   return low, high
 
 
-def _fill(outline, pad):
+def fill(outline, pad):
+  """Mask of a polygon: (mask uint8 (h, w), low (2,) int position of its pixel (0, 0)).
+
+  Args:
+    outline: (K, 2) vertices (x, y).
+    pad: pixels of margin around the polygon's bounds.
+  """
   low, high = _bounds(outline, pad)
   mask = np.zeros((high[1] - low[1], high[0] - low[0]), np.uint8)
   cv2.fillPoly(mask, [_fixed(outline - low)], 1, lineType=cv2.LINE_8, shift=_SHIFT)

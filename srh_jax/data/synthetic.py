@@ -1,23 +1,26 @@
 """Procedural synthetic stereo pairs with exact ground truth, so training runs without a dataset.
 
-Second generation (issue 15). A scene (layouts.py) is a far background, often a ground plane
-receding to a horizon, and 5-25 objects (polygons, boxes, poles, wires, fences, rings, frames,
-shapes with holes), each with its own left-view disparity field D(x, y): planes and curved
-surfaces. Textures (textures.py) are bundled photographs and procedural patterns, some
-textureless, some repetitive. Each layer is rendered into both views:
-  left view: the layer's canvas pixels as they are;
+Second generation (issue 15). A scene (layouts.py) is a far background, sometimes a side wall,
+often a ground plane receding to a horizon, and 6-25 objects (polygons, boxes, cuboids, poles,
+wires, fences, rings, frames, shapes with holes; shapes.py), each with its own left-view
+disparity field D(x, y): planes and curved surfaces. Textures (textures.py) are bundled
+photographs and procedural patterns, some textureless, some repetitive; curved surfaces are
+shaded by their slope. Each layer lives on a canvas that extends ceil(max_disp) columns right of
+the left frame (where the right camera sees) and is rendered into both views:
+  left view: pixel x shows the layer's point x;
   right view: along each row the map x -> x_r = x - D(x, y) is strictly increasing
-    (|dD/dx| <= 1/2), so it is inverted by interpolation, x(x_r), and the layer's texture, mask
-    and disparity are sampled at x(x_r): the right view shows the same surface points.
-The canvas extends ceil(max_disp) columns right of the left frame, where the right camera sees.
+    (|dD/dx| <= 1/2), so it is inverted by interpolation, x(x_r), and pixel x_r shows the point
+    x(x_r), with disparity x(x_r) - x_r: the same surface points, seen from the other camera.
+Both views sample the layer's texture and coverage at sub-pixel positions (the left one at a
+random offset per layer), so both are interpolated alike and edges are anti-aliased alike.
 Visibility in each view is a z-buffer on disparity (larger = nearer; a 3D point has the same
-disparity in both views); a left pixel is non-occluded ("nocc") if the right view shows the same
-layer at x - d. Camera effects that differ between the views (photometry.py) come last, after the
-ground truth is final.
+disparity in both views); a left pixel is non-occluded ("nocc") if the right pixel nearest to
+x - d shows the same layer. Camera effects that differ between the views (photometry.py) come
+last, after the ground truth is final.
 
-Styles: "train" (the training and in-style validation style) and "out_of_style" (photographs,
-procedural families and layout settings that "train" never uses), for validation that predicts
-transfer to unseen scenes.
+Styles: "train" (the training and in-style validation style) and "out_of_style" (photographs
+and procedural families that "train" never uses, and a layout with field kinds, clutter and
+camera heights it never has), for validation that predicts transfer to unseen scenes.
 
 Pixel centres lie at integer coordinates. Every disparity lies in [0, max_disp).
 
@@ -175,8 +178,8 @@ def render(rng, layout, texture_style, height, width, max_disp, integer):
 
   Returns:
     dict with, per view ("left", "right"): float32 (H, W, 3) images "left", "right"; float32
-    (H, W) disparities "disparity" (left view), "disparity_right"; int16 (H, W) layer ids
-    "layer_left", "layer_right" of the surface each pixel shows.
+    (H, W) disparities "disparity" (left view), "disparity_right"; int16 (H, W) "layer_left",
+    "layer_right", the index of the scene layer each pixel shows.
   """
   layers = layouts.random_layers(rng, layout, height, width, max_disp, integer)
   views = [(np.full((height, width), -np.inf, np.float32), np.zeros((height, width, 3), np.float32),
@@ -238,7 +241,7 @@ def generate(seed,
              noise_std=2.0):
   """Renders one synthetic stereo pair.
 
-  Deterministic for given arguments: the random state is seeded from (seed, index) only.
+  Deterministic for given arguments: the random state is seeded from (seed, index, style) only.
 
   Args:
     seed: non-negative int, the data set's seed.
@@ -247,8 +250,8 @@ def generate(seed,
     max_disp: exclusive upper bound on disparities (e.g. 96).
     style: "train" or "out_of_style" (held-out texture sources and layout settings).
     integer_disparity: fronto-parallel objects at integer disparities (the ground at an integer
-      disparity per row), so that with photometry_effects=False the right view is an exact copy
-      of the left on non-occluded pixels.
+      disparity per row; no walls, no cuboids), so that with photometry_effects=False the right
+      view is an exact copy of the left on non-occluded pixels away from anti-aliased edges.
     photometry_effects: apply the view-dependent camera effects of photometry.py; False gives
       the clean renderings, only rounded to uint8.
     noise_std: typical std of the Gaussian sensor noise (grey levels), per view.
@@ -257,8 +260,7 @@ def generate(seed,
     dict with "left", "right": uint8 (H, W, 3); "disparity": float32 (H, W) left-view disparity in
     [0, max_disp); "valid": bool (H, W), all True; "nocc": bool (H, W), True where the left
     pixel is seen in the right view (x - d inside the frame, and the right pixel nearest to it
-    shows the same surface, not a nearer one);
-    "name": str.
+    shows the same surface, not a nearer one); "name": str.
   """
   if height <= 0 or width <= 0:
     raise ValueError(f"synthetic.generate: height and width must be positive, got {height}x{width}")

@@ -158,6 +158,24 @@ def test_right_view_coordinates_invert_a_linear_field():
   np.testing.assert_array_equal(inside[0], expected <= w - 1 + 1e-9)
 
 
+def test_fit_field_bounds_the_slope_and_the_range():
+  rng = np.random.default_rng(0)
+  ys, xs = np.mgrid[0:20, 0:30].astype(np.float64)
+  mask = np.zeros((20, 30), bool)
+  mask[5:15, 5:25] = True
+  # A steep ramp (slope 3 px/px) is scaled to slope MAX_DX; it then spans 0.5 * 29 = 14.5 px,
+  # which fits [2, 40], so only an offset moves it to the target at variation 0.
+  field = layouts.fit_field(3.0 * (xs - 10), mask, target=20.0, low=2.0, high=40.0)
+  np.testing.assert_allclose(np.diff(field, axis=1), layouts.MAX_DX, atol=1e-5)
+  np.testing.assert_allclose(field[:, 10], 20.0, atol=1e-5)
+  # Random bumps never break the bounds.
+  for _ in range(5):
+    variation = rng.normal(0, 50, (20, 30))
+    field = layouts.fit_field(variation, mask, target=rng.uniform(0, 60), low=0.5, high=31.5)
+    assert np.abs(np.diff(field, axis=1)).max() <= layouts.MAX_DX + 1e-5
+    assert field.min() >= 0.5 and field.max() <= 31.5
+
+
 def test_disparity_histogram_covers_the_range():
   max_disp = 48
   for style in synthetic.STYLES:

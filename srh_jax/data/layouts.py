@@ -133,7 +133,7 @@ def fit_field(variation, mask, target, low, high):
     low, high: the range.
 
   Returns:
-    float32 (h, w) field = offset + scale * variation.
+    float32 (h, w) field = offset + scale * variation, clipped to [low, high].
   """
   if variation.shape[1] > 1:
     steepest = np.abs(np.diff(variation, axis=1)).max()
@@ -282,8 +282,8 @@ def random_layers(rng, layout, height, width, max_disp, integer):
     height, width: the left view's size; the canvas is width + ceil(max_disp) wide.
     max_disp: exclusive bound on every disparity.
     integer: fronto-parallel objects at integer disparities, ground at an integer disparity per
-      row: every right-view pixel then shows a canvas pixel exactly, and the right view is an
-      exact copy of the left on non-occluded pixels.
+      row, no walls or cuboids: every right-view pixel then shows a canvas point exactly, and
+      the right view is an exact copy of the left on non-occluded pixels away from edges.
 
   Returns:
     list of Layer: the background (covering the whole canvas), a wall, the ground, then the

@@ -18,6 +18,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from srh_jax import eval_lib
+from srh_jax import logs
 
 _CHECKPOINT = flags.DEFINE_string(
     "checkpoint", None, "A training workdir (or its checkpoints or step folder), a variables "
@@ -35,6 +36,7 @@ config_flags.DEFINE_config_file(
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  logs.quiet_libraries(__file__)
   config = flags.FLAGS.config or eval_lib.saved_config(_CHECKPOINT.value)
   summary = eval_lib.evaluate_checkpoint(config, _CHECKPOINT.value, _OUTPUT_DIR.value,
                                          num_images=_NUM_IMAGES.value,

@@ -5,7 +5,8 @@
       --config.data.root=/data/SceneFlow
 
 Running again on the same workdir resumes from its latest checkpoint. SIGINT or SIGTERM saves
-a checkpoint and exits with 128 + the signal's number (130, 143), not 0.
+a checkpoint and exits with 128 + the signal's number (130, 143), not 0. Other libraries' INFO
+logs (orbax, JAX) are off unless --verbosity=1 asks for them.
 """
 
 import sys
@@ -16,6 +17,7 @@ from absl import logging
 import jax
 from ml_collections import config_flags
 
+from srh_jax import logs
 from srh_jax import train_lib
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for checkpoints and logs.", required=True)
@@ -26,6 +28,7 @@ config_flags.DEFINE_config_file("config", "configs/synthetic.py", "Training conf
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+  logs.quiet_libraries(__file__)
   logging.info("JAX devices: %s", jax.devices())
   try:
     train_lib.train_and_evaluate(flags.FLAGS.config, _WORKDIR.value)

@@ -20,9 +20,8 @@ def get_config():
   config.model = ml_collections.ConfigDict()
   config.model.aggregation = "srh"  # "srh", "stacked_gru" or "cnn3d"
   config.model.remat = "step"  # "none", "step" or "nested"
-  # Also rematerialise the feature extractor's blocks: with oneDNN's convolutions 28% fewer
-  # XLA buffer bytes for about 2% more time per step (docs/benchmarks.md; with XLA's
-  # convolutions its time cost was not measured alternately).
+  # Also rematerialise the feature extractor's blocks: fewer buffer bytes for a little more
+  # time per step (one more forward of the features; measured in docs/benchmarks.md).
   config.model.remat_features = True
   # "streaming" (the default) or "volume": the same soft-argmin (within 1e-3 px, and its
   # gradient), without the (D + 1) x H x W volume in evaluation or training.
@@ -68,7 +67,7 @@ def get_config():
   config.progress_bar = True
   # On CPU, compile the train step with XLA's memory-optimised scheduler: it keeps the
   # backward pass's recomputation and transposes from being hoisted into the forward
-  # (about 40% fewer buffer bytes at 256x512; docs/benchmarks.md).
+  # (fewer buffer bytes; measured in docs/benchmarks.md).
   config.cpu_memory_scheduler = True
 
   # Multi-host: call jax.distributed.initialize() (cluster settings from the environment).

@@ -3,13 +3,10 @@
   python train.py --config=configs/synthetic.py --workdir=runs/synthetic
 
 The smallest input the model takes (256x256 crops), batch 1 and D = 32 keep a step as cheap as
-the model allows: about 3 s on a 2-core CPU. Pairs are rendered on the fly (256x320,
-disparities below 32), every one new, and 4 val pairs are evaluated at full resolution every
-100 steps. At batch 1 the per-step loss is noisy; means over 50 steps and the evaluations show
-the learning. Measured on the project's 2-core CPU with --config.eval_every_steps=50 (run for
-200 steps, then resumed to 400; about 30 minutes with other work on the machine): val EPE
-5.65 px at step 50, 5.47 at 200, 4.37 at 350, 2.46 at 400; training EPE, mean over 50 steps,
-5.43 (steps 1-50), 2.95 (151-200), 1.67 (351-400).
+the model allows. Pairs are rendered on the fly (256x320, disparities below 32), every one new,
+and 4 val pairs are evaluated at full resolution every 100 steps. At batch 1 the per-step loss
+is noisy; means over 50 steps and the evaluations show the learning (a measured run: the
+"Training" section of docs/benchmarks.md).
 """
 
 from configs import default

@@ -5,7 +5,7 @@ import importlib
 __version__ = "0.1.0"
 
 # Imported on first use, so that processes that only need srh_jax.data (grain's loading
-# workers) do not load Flax and the model (grain itself imports JAX): 0.5 s less per worker.
+# workers) do not load Flax and the model (grain itself imports JAX): each starts sooner.
 _LAZY = {"predict": "srh_jax.inference", "SRHNet": "srh_jax.models"}
 
 

@@ -1,4 +1,4 @@
-"""Stereo evaluation metrics on numpy arrays (DATA.md, "Metrics to offer").
+"""Stereo evaluation metrics on numpy arrays: those stereo benchmarks report (KITTI, Middlebury).
 
 With e = |pred - gt| over the pixels of a mask:
   * "epe": mean e (end-point error, px);

@@ -35,7 +35,7 @@ class Head(nn.Module):
 
 
 class SRHStep(nn.Module):
-  """One disparity of the stacked recurrent hourglass (SPEC rows 1-16).
+  """One disparity of the stacked recurrent hourglass (the release's `gru_f` forward, one step).
 
   State: (h1a, h2a) (B, h, w, 32); (h3a, h1b) (B, h/2, w/2, 48); (h4a, h2b) (B, h/4, w/4, 64).
   The cost map is a (B, h, w, 64) array or its `convgru.InputConv` (see `cost_inputs`).

@@ -17,8 +17,8 @@ def block_mean(x, size):
   """Mean over non-overlapping size x size blocks: PyTorch's AvgPool2d(size, size).
 
   Rows and columns past the last whole block are dropped, as there. A reshape and a mean,
-  whose gradient is a broadcast: XLA's CPU backend takes 0.7 s of a 256x512 training step for
-  the gradients of the four equivalent `reduce_window` pools.
+  whose gradient is a broadcast: on XLA's CPU backend the gradients of the four equivalent
+  `reduce_window` pools are a large share of a training step.
   (B, h, w, C) -> (B, h // size, w // size, C).
   """
   b, h, w, c = x.shape

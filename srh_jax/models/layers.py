@@ -91,7 +91,7 @@ class GroupNorm(nn.Module):
   """GroupNorm over channels-last maps, the same function and parameters as nn.GroupNorm.
 
   Statistics are reduced over the spatial axes per channel first and then per group of
-  consecutive channels, which XLA's CPU backend runs about 1.5x faster than flax's
+  consecutive channels, which XLA's CPU backend runs faster than flax's
   reduction over a (B, *spatial, groups, C / groups) view (the GroupNorms are a large
   share of the small 1/8 and 1/16 scale maps of the aggregation).
   (B, *spatial, C) -> (B, *spatial, C); variance as the mean squared deviation.

@@ -94,7 +94,7 @@ def conv(x, kernel, stride=1, padding=1, dilation=1, add=None):
   The same function as `jax.lax.conv_general_dilated`. JAX differentiates a convolution
   into convolutions with permuted dimension numbers, which XLA's CPU backend rewrites into
   its fast library form only outside loops: inside the disparity scan's backward pass they
-  fall back to a generic loop nest and the training step runs about 15x slower. Here the
+  fall back to a generic loop nest and the training step runs many times slower. Here the
   backward pass transposes the operands itself, so both gradients are convolutions in the
   forward's layout wherever they run. Under `conv_backend("onednn")` the 2-D ones and their
   gradients run in oneDNN instead, which adds `add` as it writes the output.
@@ -249,8 +249,8 @@ def _conv_transpose_4x4_s2(x, kernel):
   input, so the 2x2 patches of the input (B, h + 1, w + 1, 4 Cin) times a (4 Cin, 4 Cout)
   matrix give all four, which are then interleaved. The same function as the
   stride-dilated form, without its multiplications by inserted zeros; written as a
-  product because XLA's CPU backend takes 20x longer for the kernel gradient of either
-  convolution form (even-sized windows) than for this product's.
+  product because XLA's CPU backend takes far longer for the kernel gradient of either
+  convolution form (even-sized windows) than for this product's (docs/benchmarks.md).
 
   Args:
     x: (B, h, w, Cin).

@@ -47,6 +47,14 @@ def _strict_records(workdir):
     return [json.loads(line, parse_constant=refuse) for line in f]
 
 
+def _latest_step(workdir):
+  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"))
+  try:
+    return ckpt.latest_step()
+  finally:
+    ckpt.close()
+
+
 def _all_finite(variables):
   return all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(variables))
 
@@ -59,11 +67,8 @@ def test_diverging_update_keeps_a_finite_checkpoint_and_a_torn_log_resumes(tmp_p
   with pytest.raises(FloatingPointError, match=r"non-finite parameters or BatchNorm statistics "
                      r"after the update at step 2; stopping without saving: .*\(step 1\) is kept"):
     train_lib.train_and_evaluate(_config(3, learning_rate=1e39), workdir)
-  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"))
-  assert ckpt.latest_step() == 1
-  ckpt.close()
-  variables, step = checkpoints.load_variables(workdir)
-  assert step == 1 and _all_finite(variables)
+  assert _latest_step(workdir) == 1
+  assert _all_finite(checkpoints.load_variables(workdir)[0])
 
   # A crash during an append leaves a torn last line; the resumed run drops it and says so.
   with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
@@ -124,7 +129,7 @@ def test_sigterm_exits_143_after_saving_and_sigkill_during_a_save_resumes(tmp_pa
   process.wait(timeout=300)
   assert process.returncode == 128 + signal.SIGTERM, _tail(log)
   assert "stopped by SIGTERM at step" in _tail(log)
-  stopped = checkpoints.load_variables(workdir)[1]
+  stopped = _latest_step(workdir)
   assert stopped >= 1
 
   # Resumed, then killed while orbax writes a checkpoint (its temporary folder exists).

@@ -1,10 +1,12 @@
 """View-dependent photometry for synthetic.py: how two real cameras see the same scene differently.
 
-Applied after the ground truth is final, with independent random settings for each view (around a
-shared exposure, as two cameras of one rig): specular highlights at positions that do not follow
-the disparity, vignetting, gain and per-channel colour balance, gamma, Gaussian blur (defocus),
+Applied after the ground truth is final. Each camera draws its settings (around an exposure the
+two share): vignetting, gain and per-channel colour balance, gamma, Gaussian blur (defocus),
 Gaussian read noise plus signal-dependent shot noise, uint8 quantisation and JPEG compression at
-a random quality. A few percent of pairs are left clean (rounding only).
+a random quality. Half of the pairs come from a matched rig (the second camera has the first
+one's settings up to a slight gain difference), the others from two independently set cameras,
+the hard case. Noise and specular highlights (at positions that do not follow the disparity)
+are drawn for each view on its own. A few percent of pairs are left clean (rounding only).
 
 Example:
   left, right = photometry.degrade(rng, left_float, right_float, noise_std=2.0)
@@ -16,6 +18,11 @@ import cv2
 import numpy as np
 
 CLEAN_PROBABILITY = 0.05
+# Chance that both views come from a matched rig (the same settings up to a slight gain
+# difference; noise and highlights still differ) rather than from two differently set cameras.
+MATCHED_PROBABILITY = 0.5
+# Chance per view of specular highlights, placed independently in each view.
+HIGHLIGHT_PROBABILITY = 0.2
 # Gaussian samples read at a random offset: fresh normals would cost more than rendering the pair.
 _NOISE_BANK_LENGTH = 1 << 22
 _NOISE_BANK_SEED = 20210526
@@ -58,48 +65,62 @@ def _highlights(rng, image):
     image[y0:y1, x0:x1] += (gy[:, None] * gx[None, :])[..., None] * tint
 
 
-def _view(rng, image, exposure, noise_std):
+def _settings(rng, exposure, noise_std):
+  """One camera's random settings (a dict of the parameters `_view` applies)."""
+  return {
+      "gain": exposure * np.exp(rng.normal(0, 0.06)) * np.exp(rng.normal(0, 0.04, 3)),
+      "vignetting": rng.uniform(0, 1.2) if rng.random() < 0.5 else 0.0,
+      "gamma": np.exp(rng.normal(0, 0.12)),
+      "blur": rng.uniform(0.3, 1.2) if rng.random() < 0.4 else 0.0,
+      "read": noise_std * np.exp(rng.normal(0, 0.4)),
+      "shot": rng.uniform(0, 0.15),
+      "jpeg": int(rng.integers(30, 96)) if rng.random() < 0.4 else 0,
+  }
+
+
+def _matched(rng, settings):
+  """The second camera of a matched rig: the same settings up to a slight gain difference."""
+  return dict(settings, gain=settings["gain"] * np.exp(rng.normal(0, 0.02, 3)))
+
+
+def _view(rng, image, settings):
   """Degrades one view: float32 (H, W, 3) in [0, 255] -> uint8 (H, W, 3)."""
   height, width = image.shape[:2]
   image = image.copy()
-  if rng.random() < 0.3:
+  if rng.random() < HIGHLIGHT_PROBABILITY:
     _highlights(rng, image)
-  gain = exposure * np.exp(rng.normal(0, 0.06)) * np.exp(rng.normal(0, 0.04, 3))
-  if rng.random() < 0.5:
+  if settings["vignetting"] > 0:
     ys = (np.arange(height, dtype=np.float32) - height / 2) / max(height, width)
     xs = (np.arange(width, dtype=np.float32) - width / 2) / max(height, width)
-    falloff = 1 - np.float32(rng.uniform(0, 1.2)) * (ys[:, None]**2 + xs[None, :]**2)
+    falloff = 1 - np.float32(settings["vignetting"]) * (ys[:, None]**2 + xs[None, :]**2)
     image *= falloff[..., None]
   # Gain, colour balance and gamma as one lookup table per channel on the quantised image.
-  gamma = np.exp(rng.normal(0, 0.12))
   levels = np.arange(256, dtype=np.float64)[:, None] / 255.0
-  table = 255.0 * np.clip(levels * gain[None, :], 0, 1)**gamma
+  table = 255.0 * np.clip(levels * settings["gain"][None, :], 0, 1)**settings["gamma"]
   image = cv2.LUT(to_uint8(image), np.round(table).astype(np.uint8)[:, None, :])
-  if rng.random() < 0.4:
-    image = cv2.GaussianBlur(image, (0, 0), rng.uniform(0.3, 1.2))
-  read = noise_std * np.exp(rng.normal(0, 0.4))
-  shot = rng.uniform(0, 0.15)
-  if read > 0 or shot > 0:
+  if settings["blur"] > 0:
+    image = cv2.GaussianBlur(image, (0, 0), settings["blur"])
+  if settings["read"] > 0 or settings["shot"] > 0:
     noisy = image.astype(np.float32)
-    sigma = np.float32(read) + np.float32(shot) * cv2.sqrt(noisy)
+    sigma = np.float32(settings["read"]) + np.float32(settings["shot"]) * cv2.sqrt(noisy)
     noisy += sigma * _sensor_noise(rng, noisy.shape)
     image = to_uint8(noisy)
-  if rng.random() < 0.4:
-    quality = int(rng.integers(30, 96))
+  if settings["jpeg"]:
     # cv2 codes BGR; the channel order matters for the chroma planes.
-    ok, encoded = cv2.imencode(".jpg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    ok, encoded = cv2.imencode(".jpg", image[..., ::-1],
+                               [cv2.IMWRITE_JPEG_QUALITY, settings["jpeg"]])
     if ok:
       image = cv2.imdecode(encoded, cv2.IMREAD_COLOR)[..., ::-1]
   return image
 
 
 def degrade(rng, left, right, noise_std):
-  """Applies independent camera effects to the two views.
+  """Applies camera effects to the two views: a matched rig or two different cameras.
 
   Args:
     rng: np.random.Generator.
     left, right: float32 (H, W, 3) renderings in about [0, 255].
-    noise_std: typical std of the Gaussian read noise in grey levels (each view draws its own
+    noise_std: typical std of the Gaussian read noise in grey levels (each camera draws its own
       around it); 0 still leaves shot noise.
 
   Returns:
@@ -108,4 +129,7 @@ def degrade(rng, left, right, noise_std):
   if rng.random() < CLEAN_PROBABILITY:
     return to_uint8(left), to_uint8(right)
   exposure = np.exp(rng.normal(0, 0.15))
-  return _view(rng, left, exposure, noise_std), _view(rng, right, exposure, noise_std)
+  first = _settings(rng, exposure, noise_std)
+  second = _matched(rng, first) if rng.random() < MATCHED_PROBABILITY else _settings(
+      rng, exposure, noise_std)
+  return _view(rng, left, first), _view(rng, right, second)

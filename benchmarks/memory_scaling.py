@@ -199,20 +199,63 @@ def plot(records, path_size, path_disp, plot_max_disp, plot_size, plot_train_siz
       ax.legend(fontsize=7)
 
   pixels = lambda r: (lambda h, w: h * w / 1e6)(*(int(v) for v in r["size"].split("x")))
-  for path, select, xkey, xlabel in (
-      (path_size, lambda r: r["max_disp"] == plot_max_disp, pixels,
-       f"megapixels (max_disp {plot_max_disp})"),
-      (path_disp, lambda r: r["size"] == (plot_size if r["mode"] == "eval" else plot_train_size),
-       lambda r: r["max_disp"],
-       f"max_disp (evaluation {plot_size}, training {plot_train_size})")):
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
-    for row, mode in enumerate(("eval", "train")):
-      for col, metric in enumerate(("xla", "rss")):
-        curves(axes[row, col], mode, metric, select, xkey)
-        axes[row, col].set_xlabel(xlabel)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+  fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+  for row, mode in enumerate(("eval", "train")):
+    for col, metric in enumerate(("xla", "rss")):
+      curves(axes[row, col], mode, metric, lambda r: r["max_disp"] == plot_max_disp, pixels)
+      axes[row, col].set_xlabel(f"megapixels (max_disp {plot_max_disp})")
+  fig.tight_layout()
+  fig.savefig(path_size, dpi=90)
+  plt.close(fig)
+  _plot_max_disp(plt, records, path_disp, plot_size, plot_train_size)
+
+
+# The max_disp figure's two claims: (title, mode, size, {label: record fields}); XLA's
+# convolutions, XLA's buffer total. The release has no measurement over max_disp (only the
+# reference RSS in the size figure), so it is not drawn here.
+def _disp_panels(eval_size, train_size):
+  return (
+      (f"evaluation at {eval_size}: memory against the disparity range", "eval", eval_size,
+       {"srh, volume regression (the release's form)": {"aggregation": "srh",
+                                                         "regression": "volume"},
+        "srh, streaming regression": {"aggregation": "srh", "regression": "streaming"},
+        "stacked ConvGRU, streaming": {"aggregation": "stacked_gru", "regression": "streaming"},
+        "3D CNN (PSMNet), streaming": {"aggregation": "cnn3d", "regression": "streaming"}}),
+      (f"srh training step at {train_size}, per remat mode", "train", train_size,
+       {f"remat {remat}, {reg}": {"aggregation": "srh", "regression": reg, "remat": remat,
+                                  "remat_features": False}
+        for remat in ("step", "nested") for reg in ("volume", "streaming")}))
+
+
+def _plot_max_disp(plt, records, path, eval_size, train_size):
+  """One panel per claim, every series with its max_disp sweep (single points left out)."""
+  import matplotlib.ticker
+  panels = _disp_panels(eval_size, train_size)
+  fig, axes = plt.subplots(1, len(panels), figsize=(12, 4.8))
+  for ax, (title, mode, size, series) in zip(axes, panels):
+    for label, fields in series.items():
+      points = sorted((r["max_disp"], r["xla"]["total"] / 2 ** 30) for r in records
+                      if r["mode"] == mode and r["size"] == size and r["conv_backend"] == "xla"
+                      and r.get("xla", {}).get("total") is not None
+                      and all(r.get(k) == v for k, v in fields.items()))
+      if len(points) > 1:
+        ax.plot([p[0] for p in points], [p[1] for p in points], "o-", label=label)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("max_disp")
+    ax.set_ylabel("GiB (XLA temp + arguments + outputs)")
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ticks = sorted({r["max_disp"] for r in records if r["mode"] == mode and r["size"] == size})
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    for axis in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
+      axis(matplotlib.ticker.FormatStrFormatter("%.2g"))
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=90)
+  plt.close(fig)
+
+
 
 
 def main():

@@ -215,6 +215,12 @@ def test_no_texture_source_is_stereo_data():
     assert "motorcycle" not in argument and "disp" not in argument
 
 
+def test_every_photograph_loads_from_its_package_offline():
+  for name in textures.PHOTOS:
+    image = textures.photo(name)
+    assert image.ndim == 3 and image.shape[-1] == 3 and min(image.shape[:2]) >= 150, name
+
+
 def test_photographs_load_as_float32_once():
   image = textures.photo("astronaut")
   assert image.dtype == np.float32 and image.ndim == 3 and image.shape[-1] == 3

@@ -16,6 +16,7 @@ parameter or BatchNorm statistic stops the run with FloatingPointError, saving n
 checkpoint is written only when the state in it is finite.
 """
 
+import math
 import os
 import signal
 import time
@@ -59,6 +60,10 @@ def check_config(config):
   for field in ("log_every_steps", "checkpoint_every_steps"):
     if config[field] <= 0:
       raise ValueError(f"config.{field} must be positive, got {config[field]}")
+  if not (math.isfinite(config.learning_rate) and config.learning_rate > 0):
+    raise ValueError(f"config.learning_rate must be a positive number, got {config.learning_rate}")
+  if config.keep_checkpoints < 1:
+    raise ValueError(f"config.keep_checkpoints must be at least 1, got {config.keep_checkpoints}")
   if config.num_workers < 0:
     raise ValueError(f"config.num_workers must be 0 (load in this process) or a number of worker "
                      f"processes, got {config.num_workers}")

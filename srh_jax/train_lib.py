@@ -64,6 +64,11 @@ def check_config(config):
     raise ValueError(f"config.learning_rate must be a positive number, got {config.learning_rate}")
   if config.keep_checkpoints < 1:
     raise ValueError(f"config.keep_checkpoints must be at least 1, got {config.keep_checkpoints}")
+  splits = datasets.SYNTHETIC_SPLITS if config.data.name == "synthetic" else datasets.SPLITS
+  for field in ("train_split", "eval_split"):
+    if config[field] not in splits:
+      raise ValueError(f"config.{field} = {config[field]!r}; expected one of {splits} for "
+                       f"data.name = {config.data.name!r}")
   if config.num_workers < 0:
     raise ValueError(f"config.num_workers must be 0 (load in this process) or a number of worker "
                      f"processes, got {config.num_workers}")

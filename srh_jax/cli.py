@@ -14,7 +14,9 @@ before the model runs) -> weights (any format of `srh_jax.checkpoints.load_varia
 
 import argparse
 import glob
+import math
 import os
+import sys
 import time
 import warnings
 
@@ -41,6 +43,10 @@ def vertical_misalignment(left, right, min_matches=20):
   Returns:
     float median |y_left - y_right| over the matches, or None when there are too few.
   """
+  # ORB finds no keypoint within its 31 px edge threshold, so a side under 63 px has none, and
+  # below a few pixels its 8-level pyramid fails outright (cv2.error in resize).
+  if min(left.shape[:2] + right.shape[:2]) < 63:
+    return None
   orb = cv2.ORB_create(nfeatures=2000)
   found = [orb.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY),
                                 None) for image in (left, right)]
@@ -75,6 +81,12 @@ def find_pairs(left, right):
     list of (left path, right path, name), name the left path relative to the common
     folder of the left images, without extension (outputs are named after it).
   """
+  for path in (left, right):
+    if not os.path.exists(path) and not any(c in path for c in "*?["):
+      raise FileNotFoundError(f"{path} does not exist (expected an image, a folder or a glob "
+                              "pattern)")
+  if os.path.isdir(left) != os.path.isdir(right):
+    raise ValueError(f"{left} and {right}: give two images, two folders or two glob patterns")
   if os.path.isfile(left) and os.path.isfile(right):
     return [(left, right, os.path.splitext(os.path.basename(left))[0])]
   if os.path.isdir(left) and os.path.isdir(right):
@@ -143,6 +155,11 @@ def _parse_args(argv):
       parser.error(f"--color_scale must be 'pair', 'folder' or a number, got {args.color_scale!r}")
   if (args.focal is None) != (args.baseline is None):
     parser.error("--focal and --baseline go together")
+  for name in ("focal", "baseline", "doffs"):
+    value = getattr(args, name)
+    if value is not None and not (math.isfinite(value) and (value > 0 or name == "doffs")):
+      parser.error(f"--{name} must be a finite number{'' if name == 'doffs' else ' above 0'}, "
+                   f"got {value}")
   if args.calib and args.focal is not None:
     parser.error("give --calib or --focal/--baseline, not both")
   if (args.depth or args.ply) and not (args.calib or args.focal is not None):
@@ -161,7 +178,14 @@ def _load_weights(args):
   """(variables, model_config) from --checkpoint or --random_init."""
   if args.random_init is not None:
     return inference.random_variables(args.random_init), {"aggregation": "srh"}
-  return checkpoints.load_variables(args.checkpoint)
+  try:
+    return checkpoints.load_variables(args.checkpoint)
+  except (OSError, ValueError):
+    raise
+  # orbax and torch report a corrupt or partial checkpoint with whatever type comes up.
+  except Exception as e:  # pylint: disable=broad-except
+    raise ValueError(f"--checkpoint {args.checkpoint} cannot be read ({type(e).__name__}: {e}); "
+                     "expected a complete checkpoint") from e
 
 
 def _calibrations(args, pairs):
@@ -184,19 +208,39 @@ def _calibrations(args, pairs):
 
 
 def _outputs(args, pairs):
-  """{left path: {suffix: output path}} of every file the run writes; raises FileExistsError
-  before anything runs if one of them is an input image."""
+  """{left path: {suffix: output path}} of every file the run writes, their folders created.
+
+  Raises, before anything runs, FileExistsError when an output is an input image or two pairs
+  would write the same file, OSError when a folder cannot be created or written.
+  """
   suffixes = [suffix for wanted, suffix in (
       (args.pfm, ".pfm"), (args.png, ".png"), (args.npy, ".npy"), (args.depth, "_depth.pfm"),
       (args.ply, ".ply"), (args.color, "_color.png")) if wanted]
   inputs = {os.path.abspath(p) for pair in pairs for p in pair[:2]}
-  outputs = {}
+  outputs, writers = {}, {}
   for left_path, _, name in pairs:
     outputs[left_path] = {s: os.path.join(args.out, name) + s for s in suffixes}
     for path in outputs[left_path].values():
       if os.path.abspath(path) in inputs:
         raise FileExistsError(f"{path} is an input image; choose another --out")
+      other = writers.setdefault(os.path.abspath(path), left_path)
+      if other != left_path:
+        raise FileExistsError(f"{other} and {left_path} would both write {path} (outputs are "
+                              "named after the left image without its extension)")
+  for folder in {os.path.dirname(os.path.abspath(p)) for p in writers}:
+    os.makedirs(folder, exist_ok=True)
+    if not os.access(folder, os.W_OK):
+      raise PermissionError(f"cannot write to {folder} (--out {args.out})")
   return outputs
+
+
+def _read_pair(left_path, right_path):
+  """The pair's uint8 RGB images; ValueError unless they have one size."""
+  left, right = io.read_image(left_path), io.read_image(right_path)
+  if left.shape != right.shape:
+    raise ValueError(f"{left_path} is {left.shape[1]}x{left.shape[0]} but {right_path} is "
+                     f"{right.shape[1]}x{right.shape[0]}: a rectified pair has one size")
+  return left, right
 
 
 def main(argv=None):
@@ -210,14 +254,13 @@ def main(argv=None):
   if args.png and max_disp >= 256:
     raise ValueError(f"--png (KITTI 16-bit, d * 256) holds disparities below 256 px but max_disp "
                      f"is {max_disp}; use --pfm or --npy")
+  for left_path, right_path, _ in pairs:  # every input checked before the model runs
+    _read_pair(left_path, right_path)
   # With a folder-wide colour scale the colour images wait for the last pair.
   folder_colors = {}
   seen_sizes = set()
   for left_path, right_path, name in pairs:
-    left, right = io.read_image(left_path), io.read_image(right_path)
-    if left.shape != right.shape:
-      raise ValueError(f"{left_path} is {left.shape[1]}x{left.shape[0]} but {right_path} is "
-                       f"{right.shape[1]}x{right.shape[0]}: a rectified pair has one size")
+    left, right = _read_pair(left_path, right_path)
     warn_if_unrectified(left, right, name)
     h, w, _ = left.shape
     start = time.perf_counter()
@@ -230,7 +273,6 @@ def main(argv=None):
     seen_sizes.add(size)
 
     output = outputs[left_path]
-    os.makedirs(os.path.dirname(os.path.abspath(os.path.join(args.out, name))), exist_ok=True)
     if args.pfm:
       io.write_pfm(output[".pfm"], disparity)
     if args.png:
@@ -266,5 +308,15 @@ def _write_color(path, disparity, vmax):
     raise OSError(f"could not write {path}")
 
 
+def console_main(argv=None):
+  """The `srh-predict` entry point: `main`, with a wrong input, output or option reported as
+  one line on stderr and exit status 2 (as argparse does) instead of a traceback."""
+  try:
+    main(argv)
+  except (OSError, ValueError) as e:  # FileNotFoundError, FileExistsError, io.FormatError, ...
+    print(f"srh-predict: error: {e}".replace("\n", " "), file=sys.stderr)
+    sys.exit(2)
+
+
 if __name__ == "__main__":
-  main()
+  console_main()

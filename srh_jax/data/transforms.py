@@ -48,8 +48,8 @@ def _compensated_sum(x, axes):
   """Sum over axes with a (sum, rounding error) float32 pair per partial sum.
 
   Each addition keeps its exact rounding error (Knuth's TwoSum), so the result is good to
-  about float32 rounding whatever order XLA adds in; a plain float32 sum of N terms is
-  off by up to sqrt(N) times that.
+  about float32 rounding whatever order XLA adds in, where a plain float32 sum's error
+  grows with the number of terms by an amount that depends on that order.
 
   Args:
     x: float32 jax array.

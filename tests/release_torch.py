@@ -17,6 +17,8 @@ are here for the state_dict's sake and never called either. `our_training_pass` 
 same pass on our side. Used by tests/test_release_parity.py and benchmarks/release_parity.py.
 """
 
+import copy
+
 import jax
 import numpy as np
 import torch
@@ -261,9 +263,9 @@ def random_state_dict(model, seed=0):
   return state
 
 
-def _nchw(x):
-  """(B, H, W, C) array -> (B, C, H, W) float32 tensor."""
-  return torch.from_numpy(np.ascontiguousarray(np.asarray(x, np.float32).transpose(0, 3, 1, 2)))
+def _nchw(x, dtype=torch.float32):
+  """(B, H, W, C) array -> (B, C, H, W) tensor of dtype."""
+  return torch.from_numpy(np.ascontiguousarray(np.asarray(x).transpose(0, 3, 1, 2))).to(dtype)
 
 
 def standardize(image):
@@ -297,19 +299,20 @@ def training_pass(model, left, right, gt, weights):
   0 < gt < max_disp.
 
   Args:
-    model: a `ReleaseSRHNet`; its BatchNorm statistics are updated, its gradients set.
+    model: a `ReleaseSRHNet` (float32, or float64 for a reference); a copy of it runs, so
+      its BatchNorm statistics stay as they were.
     left, right: (B, H, W, 3) standardised float images.
     gt: (B, H, W) ground-truth disparity.
     weights: (w1, w2) for the two heads.
 
   Returns:
     (loss float, d1, d2 (B, H, W) numpy, gradients: key -> numpy array for every
-    parameter, zeros for the modules the forward pass never calls).
+    parameter, zeros for the modules the forward pass never calls), in the model's dtype.
   """
-  model.train()
-  model.zero_grad()
-  d1, d2 = model(_nchw(left), _nchw(right))
-  gt = torch.from_numpy(np.asarray(gt, np.float32))
+  model = copy.deepcopy(model).train()
+  dtype = next(model.parameters()).dtype
+  d1, d2 = model(_nchw(left, dtype), _nchw(right, dtype))
+  gt = torch.from_numpy(np.asarray(gt)).to(dtype)
   mask = (gt > 0) & (gt < model.max_disp)
   loss = sum(w * F.smooth_l1_loss(d[mask], gt[mask]) for w, d in zip(weights, (d1, d2)))
   loss.backward()

@@ -8,7 +8,7 @@ then both networks run on the same inputs, at the smallest sizes the model takes
 - `srh_jax.predict` at 250x301 against the release's test-time recipe: float64 numpy
   standardisation, zeros on top and left up to a multiple of 16, the crop back; on a
   uniform-noise pair and a bright low-contrast pair (mean 230, std 0.46), where float32
-  statistics move the disparity by about 0.09 px;
+  statistics (the old `standardize`) moved the disparity by 0.08 px;
 - training (batch statistics, the training config's model): both heads, the 0.4 / 1.2
   smooth-L1 loss over 0 < gt < D and its gradient with respect to every parameter.
 Disparities must agree within 0.01 px, gradients within float32 noise. A swapped head
@@ -112,12 +112,11 @@ def test_training_heads_match_release(training):
 # The heads' output biases: a constant added to every disparity's cost cancels in the
 # softmax, so their exact gradient is zero and each side's is rounding alone.
 _ZERO_GRADIENT = ("head1", "head2")
-# Float32 noise: here the release's own float32 gradient is off its float64 one by 6e-3
-# relative L2 over all parameters and by up to 1.4e-2 in one tensor (a BatchNorm's);
-# ours is off the release's float32 one by about 8e-3 and 1.5e-2 (2026-12-18, on this test's
-# inputs; `benchmarks/release_parity.py --size 256x256 --predict_size 250x301 --max_disp 32
-# --batch 2 --float64` measures both). A wrong loss weight or a wrong gradient moves these
-# by orders of magnitude.
+# Float32 noise, as benchmarks/results/release_parity_256x256.md measured it at this test's
+# sizes (other inputs): the release's own float32 gradient is off its float64 one by 3.5e-3
+# relative L2 over all parameters and 6.2e-3 in the worst tensor, ours by 4.7e-3 and 1.0e-2;
+# ours is off the release's float32 one by 4.8e-3 and 8.7e-3. A swapped head import gives
+# 1.1 over all parameters.
 GLOBAL_TOLERANCE = 2e-2
 TENSOR_TOLERANCE = 5e-2
 

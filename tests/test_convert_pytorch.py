@@ -3,14 +3,13 @@
 A synthetic state_dict with exactly the release's keys and shapes (the reference list) and
 random values is converted; the tree must be SRHNet's, and single layers (conv, transposed
 conv, BatchNorm in inference mode, ConvGRU cell, head) applied with the converted weights
-must match the same layers built in PyTorch from the original weights.
+must match the same layers built in PyTorch from the original weights. The whole network
+against the release is tests/test_release_parity.py; reading and writing .pth files and the
+conversion's command line are tests/test_checkpoints.py.
 """
 
-import json
-import os
 import pathlib
 
-import cv2
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -18,7 +17,6 @@ import numpy as np
 import pytest
 
 from srh_jax import convert_pytorch
-from srh_jax import inference
 from srh_jax.models import aggregation
 from srh_jax.models import convgru
 from srh_jax.models import features
@@ -228,35 +226,3 @@ def test_heads(converted, torch_side, release, ours):
   out = aggregation.Head().apply({"params": params}, x)
   with torch.no_grad():
     _close(out, _nhwc(head(torch.from_numpy(_nchw(x))))[..., 0])
-
-
-def test_command_line(converted, torch_side, tmp_path, capsys):
-  torch, _ = torch_side
-  state_dict, variables, _ = converted
-  path = tmp_path / "release.pth"
-  torch.save({"epoch": 10, "state_dict": {k: torch.from_numpy(np.array(v))
-                                          for k, v in state_dict.items()}}, path)
-  out = tmp_path / "converted"
-  convert_pytorch.main([str(path), str(out)])
-  printed = capsys.readouterr().out
-  assert "dropped unused module conv_start (5,136 parameters)" in printed
-  assert "dropped unused module gru_f.conv_start (53,440 parameters)" in printed
-  assert "4,641,938 parameters" in printed
-  loaded, model_config = inference.load_variables(out)
-  assert model_config == {"max_disp": 192, "aggregation": "srh"}
-  jax.tree.map(np.testing.assert_array_equal, loaded, variables)
-  assert "release.pth" in json.loads((out / inference.MODEL_FILE).read_text())["source"]
-  with pytest.raises(FileExistsError, match="--overwrite"):
-    convert_pytorch.main([str(path), str(out)])
-  convert_pytorch.main([str(path), str(out), "--overwrite"])
-  assert os.path.isdir(out / inference.VARIABLES_SUBDIR)
-
-  # srh-predict takes the .pth file itself too, with the same result.
-  image = np.random.default_rng(7).integers(0, 256, (200, 250, 3), dtype=np.uint8)
-  assert cv2.imwrite(str(tmp_path / "im.png"), image)
-  for checkpoint, name in ((path, "from_pth"), (out, "from_dir")):
-    inference.main([str(tmp_path / "im.png")] * 2 + ["--checkpoint", str(checkpoint),
-                                                     "--max_disp", "16", "--npy", "--out",
-                                                     str(tmp_path / name)])
-  np.testing.assert_array_equal(np.load(tmp_path / "from_pth/im.npy"),
-                                np.load(tmp_path / "from_dir/im.npy"))

@@ -3,7 +3,7 @@
   python train.py --config=configs/kitti2012.py --workdir=runs/kitti2012 \
       --config.data.root=/data/kitti2012 --config.init_checkpoint=runs/sceneflow/checkpoints
 
-Trains on the 180 training pairs outside the 14-image validation split (`datasets.KITTI2012_VAL`,
+Trains on the 180 training pairs outside the 14-image validation split (`folders.KITTI2012_VAL`,
 fixed so that runs compare) and evaluates on those 14 (D1 pooled over pixels, the KITTI
 convention).
 """

@@ -3,7 +3,7 @@
   python train.py --config=configs/kitti2015.py --workdir=runs/kitti2015 \
       --config.data.root=/data/kitti2015 --config.init_checkpoint=runs/sceneflow/checkpoints
 
-Trains on the 180 training pairs outside the 20-image validation split (`datasets.KITTI2015_VAL`,
+Trains on the 180 training pairs outside the 20-image validation split (`folders.KITTI2015_VAL`,
 fixed so that runs compare) and evaluates on those 20 (D1 pooled over pixels, the KITTI
 convention).
 """

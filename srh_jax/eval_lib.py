@@ -222,19 +222,19 @@ def evaluate_and_log(config, variables, dataset, step, writer, workdir):
   Returns:
     the `summarize` dict.
   """
-  max_disp = eval_lib.eval_max_disp(config)
+  max_disp = eval_max_disp(config)
   logged = {}
 
   def keep_images(i, sample, prediction):
     if i < config.num_eval_images_to_log:
       logged[i] = (sample, prediction)
 
-  accumulator = eval_lib.evaluate(
+  accumulator = evaluate(
       variables, dataset, model_options=dict(config.model),
       max_disp=max_disp, num_images=config.num_eval_images, on_prediction=keep_images,
       progress=False)
-  summary = eval_lib.summarize(accumulator, dataset=config.data.name, split=config.eval_split,
-                               max_disp=max_disp, aggregate=config.eval_aggregate)
+  summary = summarize(accumulator, dataset=config.data.name, split=config.eval_split,
+                      max_disp=max_disp, aggregate=config.eval_aggregate)
   if jax.process_index() == 0:
     scalars = {k: v for k, v in summary.items() if isinstance(v, float)}
     run_log.append(os.path.join(workdir, "eval_metrics.jsonl"), {"step": step, **scalars})

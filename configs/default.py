@@ -35,6 +35,9 @@ def get_config():
   config.data = datasets.default_data_config()
   config.train_split = "train"
   config.eval_split = "test"
+  # Further splits evaluated during training beside eval_split (e.g. ("val_ood",) for the
+  # synthetic data's out-of-style validation); logged per split.
+  config.extra_eval_splits = ()
   config.crop_size = (256, 576)  # (height, width), multiples of 16, each >= 256
   config.batch_size = 3  # global, over all devices and hosts
   config.num_workers = 0  # data-loading worker processes (0: in the main process)

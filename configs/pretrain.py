@@ -4,19 +4,20 @@
 
 Every pair is new (srh_jax.data.synthetic, style "train": bundled photographs and procedural
 textures on receding ground planes, walls, slanted and curved objects, thin structures and
-holes, with view-dependent photometry). Crops of 256x384 at D = 96 keep a step within a few
-seconds in bfloat16 on 2 cores while covering the disparities of real use; the recurrent
-weights are shared over disparity, so a larger test-time max_disp runs too. Validation runs on
-the out-of-style split (photographs, textures and layouts that training never sees), the proxy
-for transfer to real cameras. The run resumes exactly from its workdir (keep it outside the
-work tree); stop and restart it as often as needed.
+holes, with view-dependent photometry). The smallest crop the model takes (256x256) at D = 64
+buys the most steps of a CPU budget; the recurrent weights are shared over disparity, so a
+larger test-time max_disp runs too. Float32: bfloat16 pays off only on CPUs with AMX, and
+on CPUs without it a bfloat16 step is slower (docs/benchmarks.md). Validation runs on the in-style val split and on the
+out-of-style val_ood split (photographs, textures and layouts that training never sees), the
+proxy for transfer to real cameras. The run resumes exactly from its workdir (keep it outside
+the work tree); stop and restart it as often as needed.
 """
 
 from configs import default
 
 # Optimizer steps of the whole recipe, and the step after which the learning rate drops.
-TRAIN_STEPS = 8000
-LR_DROP_STEP = 6800
+TRAIN_STEPS = 7000
+LR_DROP_STEP = 6000
 PAIRS = 100_000  # distinct training pairs (one epoch); more than the run draws
 
 
@@ -26,18 +27,18 @@ def get_config():
   config.data.name = "synthetic"
   config.data.synthetic_length = PAIRS
   config.data.synthetic_val_length = 16
-  config.data.synthetic_height = 320
-  config.data.synthetic_width = 448
-  config.data.synthetic_max_disp = 96
-  config.max_disp = 96
-  config.crop_size = (256, 384)
+  config.data.synthetic_height = 288
+  config.data.synthetic_width = 352
+  config.data.synthetic_max_disp = 64
+  config.max_disp = 64
+  config.crop_size = (256, 256)
   config.batch_size = 1
-  # bfloat16 compute with float32 parameters, optimizer state, soft-argmin and loss.
-  config.model.dtype = "bfloat16"
-  config.model.remat = "none"  # memory allows it at this size; no recomputation
+  config.model.dtype = "float32"
+  config.model.remat = "step"
   config.model.remat_features = False
   config.train_split = "train"
   config.eval_split = "val_ood"
+  config.extra_eval_splits = ("val",)
   config.num_train_steps = TRAIN_STEPS
   config.learning_rate = 1e-3
   config.lr_drop_epochs = (LR_DROP_STEP / PAIRS,)

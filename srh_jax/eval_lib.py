@@ -207,14 +207,16 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
   return summary
 
 
-def evaluate_and_log(config, variables, dataset, step, writer, workdir):
-  """Evaluation during training: config.num_eval_images of the eval split, the scalars
-  appended to workdir/eval_metrics.jsonl and, with images, written to TensorBoard.
+def evaluate_and_log(config, variables, dataset, split, step, writer, workdir):
+  """Evaluation during training: config.num_eval_images of one split, the scalars appended to
+  workdir/eval_metrics.jsonl (with the split's name) and, with images, written to TensorBoard
+  (under eval/ for config.eval_split, eval_<split>/ for the others).
 
   Args:
     config: the training ConfigDict.
     variables: this process's copy of the model variables (numpy).
-    dataset: the eval split.
+    dataset: the split's dataset.
+    split: its name (config.eval_split or one of config.extra_eval_splits).
     step: the training step, for the records.
     writer: the tensorboardX writer (None off the chief process).
     workdir: the run's folder.
@@ -223,6 +225,7 @@ def evaluate_and_log(config, variables, dataset, step, writer, workdir):
     the `summarize` dict.
   """
   max_disp = eval_max_disp(config)
+  tag = "eval" if split == config.eval_split else f"eval_{split}"
   logged = {}
 
   def keep_images(i, sample, prediction):
@@ -233,23 +236,24 @@ def evaluate_and_log(config, variables, dataset, step, writer, workdir):
       variables, dataset, model_options=dict(config.model),
       max_disp=max_disp, num_images=config.num_eval_images, on_prediction=keep_images,
       progress=False)
-  summary = summarize(accumulator, dataset=config.data.name, split=config.eval_split,
-                      max_disp=max_disp, aggregate=config.eval_aggregate)
+  summary = summarize(accumulator, dataset=config.data.name, split=split, max_disp=max_disp,
+                      aggregate=config.eval_aggregate)
   if jax.process_index() == 0:
     scalars = {k: v for k, v in summary.items() if isinstance(v, float)}
-    run_log.append(os.path.join(workdir, "eval_metrics.jsonl"), {"step": step, **scalars})
+    run_log.append(os.path.join(workdir, "eval_metrics.jsonl"),
+                   {"step": step, "split": split, **scalars})
     for name, value in scalars.items():
-      writer.add_scalar(f"eval/{name}", value, step)
+      writer.add_scalar(f"{tag}/{name}", value, step)
     for i, (sample, prediction) in sorted(logged.items()):
       gt, valid = sample["disparity"], sample["valid"]
-      writer.add_image(f"eval_{i}/disparity", visualize.colorize_disparity(prediction, 0, max_disp),
+      writer.add_image(f"{tag}_{i}/disparity", visualize.colorize_disparity(prediction, 0, max_disp),
                        step, dataformats="HWC")
-      writer.add_image(f"eval_{i}/ground_truth", visualize.colorize_disparity(
+      writer.add_image(f"{tag}_{i}/ground_truth", visualize.colorize_disparity(
           np.where(valid, gt, np.nan), 0, max_disp), step, dataformats="HWC")
-      writer.add_image(f"eval_{i}/error", visualize.colorize_error(prediction, gt, valid), step,
+      writer.add_image(f"{tag}_{i}/error", visualize.colorize_error(prediction, gt, valid), step,
                        dataformats="HWC")
     writer.flush()
   logging.info("Evaluation at step %d on %d %s/%s images: %s", step, summary["num_images"],
-               config.data.name, config.eval_split,
-               ", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad3", "d1")))
+               config.data.name, split,
+               ", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad2", "bad3", "d1")))
   return summary

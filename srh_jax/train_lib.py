@@ -65,9 +65,10 @@ def check_config(config):
   if config.keep_checkpoints < 1:
     raise ValueError(f"config.keep_checkpoints must be at least 1, got {config.keep_checkpoints}")
   splits = datasets.SYNTHETIC_SPLITS if config.data.name == "synthetic" else datasets.SPLITS
-  for field in ("train_split", "eval_split"):
-    if config[field] not in splits:
-      raise ValueError(f"config.{field} = {config[field]!r}; expected one of {splits} for "
+  for field, split in [("train_split", config.train_split), ("eval_split", config.eval_split)] + [
+      ("extra_eval_splits", split) for split in config.extra_eval_splits]:
+    if split not in splits:
+      raise ValueError(f"config.{field} names {split!r}; expected one of {splits} for "
                        f"data.name = {config.data.name!r}")
   if config.num_workers < 0:
     raise ValueError(f"config.num_workers must be 0 (load in this process) or a number of worker "
@@ -207,7 +208,8 @@ def train_and_evaluate(config, workdir):
 
   train_data = datasets.build(config.data, config.train_split)
   evaluating = config.num_eval_images != 0
-  eval_data = datasets.build(config.data, config.eval_split) if evaluating else None
+  eval_splits = (config.eval_split, *config.extra_eval_splits) if evaluating else ()
+  eval_data = {split: datasets.build(config.data, split) for split in eval_splits}
   steps_per_epoch = max(1, len(train_data) // config.batch_size)
   total_steps = num_train_steps(config, steps_per_epoch)
   programs = train_step.make_programs(config, steps_per_epoch, mesh)
@@ -290,8 +292,9 @@ def train_and_evaluate(config, workdir):
           ckpt.save(step, state, config, iterator.get_state())
           last_saved = step
         if eval_now:
-          eval_lib.evaluate_and_log(config, _host_variables(state), eval_data, step, writer,
-                                    workdir)
+          variables = _host_variables(state)
+          for split, dataset in eval_data.items():
+            eval_lib.evaluate_and_log(config, variables, dataset, split, step, writer, workdir)
           tick = time.time()
       if stop.signal is not None and step != last_saved:
         # The signal came while the host waited for the last step.

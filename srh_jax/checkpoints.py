@@ -17,6 +17,8 @@ The formats:
   {"params", "batch_stats"} under `variables/` and the model fields that belong to the
   weights (`MODEL_FIELDS`: max_disp at training, aggregation) in `model.json`. The converted
   release weights take this form.
+- A weights file (`srh_jax.pretrained`): one .npz of the variables and model fields; the
+  weights trained in this project ship in this form.
 - The authors' released PyTorch `.pth` file, converted as it is read (`srh_jax.convert_pytorch`;
   needs torch, `pip install 'srh-jax[torch]'`).
 """
@@ -33,6 +35,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from srh_jax import convert_pytorch
+from srh_jax import pretrained
 
 VARIABLES_SUBDIR = "variables"
 MODEL_FILE = "model.json"
@@ -244,12 +247,15 @@ def load_variables(path):
   Args:
     path: a training checkpoint (a run's workdir, its checkpoints folder, or one step's
       folder: the latest step unless a step's folder is given), a variables checkpoint
-      (`save_variables`), or a released PyTorch .pth file (converted on the fly; needs torch).
+      (`save_variables`), a weights file (`srh_jax.pretrained`, .npz), or a released PyTorch
+      .pth file (converted on the fly; needs torch).
 
   Returns:
     (variables {"params", "batch_stats"}, model_config: the `MODEL_FIELDS` recorded).
   """
   path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+  if os.path.isfile(path) and path.endswith(".npz"):
+    return pretrained.load(path)
   if os.path.isfile(path):
     return _load_torch(path)
   if os.path.isfile(os.path.join(path, MODEL_FILE)):

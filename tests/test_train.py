@@ -85,15 +85,17 @@ def test_interrupted_and_resumed_run_continues_exactly(reference_run, tmp_path, 
   shutil.copytree(os.path.join(reference_dir, "checkpoints", "2"),
                   os.path.join(tmp_path, "checkpoints", "2"))
 
-  # SIGINT arrives while step 3 is prepared: the run finishes step 3, saves it and returns.
+  # SIGINT arrives while step 3 is prepared: the run finishes step 3, saves it and stops.
   place = train_lib.sharding.shard_batch
   def interrupt_once(batch, mesh):
     monkeypatch.setattr(train_lib.sharding, "shard_batch", place)
     os.kill(os.getpid(), signal.SIGINT)
     return place(batch, mesh)
   monkeypatch.setattr(train_lib.sharding, "shard_batch", interrupt_once)
-  state = train_lib.train_and_evaluate(config, str(tmp_path))
-  assert int(state.step) == 3
+  with pytest.raises(train_lib.Interrupted) as stopped:
+    train_lib.train_and_evaluate(config, str(tmp_path))
+  assert stopped.value.signum == signal.SIGINT and stopped.value.exit_code == 130
+  assert stopped.value.step == 3 and int(stopped.value.state.step) == 3
   assert checkpoints.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 3
 
   state = train_lib.train_and_evaluate(config, str(tmp_path))

@@ -3,11 +3,15 @@
   python evaluate.py --checkpoint=runs/sceneflow --output_dir=out/sceneflow_test
   python evaluate.py --checkpoint=converted/kitti --config=configs/kitti2015.py \
       --config.data.root=/data/kitti2015 --output_dir=out/kitti [--save_predictions]
+  python evaluate.py --baseline=sgbm --config=configs/pretrain.py --config.eval_split=val_ood \
+      --output_dir=out/sgbm_val_ood
 
 --checkpoint takes what srh-predict takes: a training workdir (or its checkpoints or step
 folder), a variables checkpoint (converted release weights) or a released .pth file. The
 config defaults to the one saved with a training checkpoint; --config replaces it (needed
 for the other two), and configs/checkpoint.py:PATH loads the saved one for flags to edit.
+--baseline=sgbm scores OpenCV's StereoSGBM (srh_jax/baselines.py) instead of a checkpoint,
+through the same protocol (it needs --config).
 Writes OUT/metrics.json, OUT/per_image.csv and, with --save_predictions, OUT/predictions/ (PFM
 and colour-mapped PNG). The test-time disparity range is config.eval_max_disp (default:
 max_disp).
@@ -22,7 +26,9 @@ from srh_jax import logs
 
 _CHECKPOINT = flags.DEFINE_string(
     "checkpoint", None, "A training workdir (or its checkpoints or step folder), a variables "
-    "checkpoint or a released .pth file.", required=True)
+    "checkpoint, a weights file or a released .pth file.")
+_BASELINE = flags.DEFINE_enum("baseline", None, ["sgbm"],
+                              "Score a classical method instead of a checkpoint.")
 _OUTPUT_DIR = flags.DEFINE_string("output_dir", None, "Folder for the results.", required=True)
 _SAVE_PREDICTIONS = flags.DEFINE_bool("save_predictions", False,
                                       "Write each prediction as PFM and colour-mapped PNG.")
@@ -37,9 +43,13 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   logs.quiet_libraries(__file__)
+  if (_CHECKPOINT.value is None) == (_BASELINE.value is None):
+    raise app.UsageError("pass either --checkpoint or --baseline")
+  if _BASELINE.value and flags.FLAGS.config is None:
+    raise app.UsageError("--baseline needs --config (the dataset and split to score)")
   config = flags.FLAGS.config or eval_lib.saved_config(_CHECKPOINT.value)
   summary = eval_lib.evaluate_checkpoint(config, _CHECKPOINT.value, _OUTPUT_DIR.value,
-                                         num_images=_NUM_IMAGES.value,
+                                         baseline=_BASELINE.value, num_images=_NUM_IMAGES.value,
                                          save_predictions=_SAVE_PREDICTIONS.value)
   print(", ".join(f"{k} {summary[k]:.4g}" for k in ("epe", "bad1", "bad2", "bad3", "d1")),
         f"({summary['num_images']} images, {summary['protocol']['aggregate']})")

@@ -76,3 +76,20 @@ def sgbm(left, right, *, max_disp=192):
   raw = matcher.compute(to_bgr(left), to_bgr(right))  # int16, 4 fractional bits; < 0: no match
   disparity = raw.astype(np.float32) / 16.0
   return fill_invalid(disparity, raw >= 0)
+
+
+METHODS = {"sgbm": sgbm}
+
+
+def predictor(name, max_disp):
+  """predict(left, right) -> (H, W) disparity of the baseline `name` (a key of METHODS)."""
+  if name not in METHODS:
+    raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(METHODS)}")
+  return lambda left, right: METHODS[name](left, right, max_disp=max_disp)
+
+
+def describe(name):
+  """What metrics.json records of the baseline: its name and parameters."""
+  parameters = {k: int(v) for k, v in SGBM_PARAMETERS.items()}
+  return {"method": f"baseline {name}", "parameters": parameters,
+          "holes": "filled per row with the smaller neighbouring valid disparity"}

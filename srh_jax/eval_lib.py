@@ -20,6 +20,7 @@ import ml_collections
 import numpy as np
 import tqdm
 
+from srh_jax import baselines
 from srh_jax import checkpoints
 from srh_jax import inference
 from srh_jax import metrics
@@ -60,14 +61,19 @@ def image_indices(num_available, num_images):
   return sorted(set(np.linspace(0, num_available - 1, num_images).round().astype(int).tolist()))
 
 
-def evaluate(variables, dataset, *, model_options, max_disp, num_images=-1, on_prediction=None,
-             progress=True):
+def network_predictor(variables, model_options, max_disp):
+  """predict(left, right) -> (H, W) disparity of the network, as `srh_jax.predict` runs it."""
+  return lambda left, right: inference.predict(variables, left, right, max_disp=max_disp,
+                                               **model_options)
+
+
+def evaluate(predict, dataset, *, max_disp, num_images=-1, on_prediction=None, progress=True):
   """Predicts every selected image of `dataset` and accumulates the metrics.
 
   Args:
-    variables: model variables ({"params", "batch_stats"}).
+    predict: (left, right) uint8 (H, W, 3) images -> (H, W) float32 disparity: the network
+      (`network_predictor`) or a baseline (`srh_jax.baselines`).
     dataset: sequence of samples ("left", "right", "disparity", "valid", optional "nocc", "name").
-    model_options: `SRHNet` fields other than max_disp (a config's `model` section).
     max_disp: disparity range at test time; also the metrics' gt < max_disp mask.
     num_images: how many images (evenly spaced over the split); -1 for all.
     on_prediction: optional callback(position, sample, prediction (H, W) float32).
@@ -80,8 +86,7 @@ def evaluate(variables, dataset, *, model_options, max_disp, num_images=-1, on_p
   indices = image_indices(len(dataset), num_images)
   for position, index in enumerate(tqdm.tqdm(indices, unit="image", disable=not progress)):
     sample = dataset[index]
-    prediction = inference.predict(variables, sample["left"], sample["right"], max_disp=max_disp,
-                                   **model_options)
+    prediction = predict(sample["left"], sample["right"])
     accumulator.update(prediction, sample["disparity"], sample["valid"], nocc=sample.get("nocc"),
                        name=sample["name"])
     if on_prediction is not None:
@@ -148,9 +153,9 @@ def saved_config(checkpoint):
                      "pass one, e.g. --config=configs/kitti2015.py") from None
 
 
-def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_predictions=False,
-                        progress=True):
-  """Evaluates a checkpoint on config.data / config.eval_split and writes the results.
+def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_images=-1,
+                        save_predictions=False, progress=True):
+  """Evaluates a checkpoint (or a baseline) on config.data / config.eval_split; writes the results.
 
   Writes output_dir/metrics.json (`summarize`), output_dir/per_image.csv and, with
   save_predictions, output_dir/predictions/<name>.pfm (float32 disparity) and <name>.png (colour
@@ -161,7 +166,9 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
       eval_aggregate).
     checkpoint: any format of `checkpoints.load_variables`: a training run's workdir, its
       checkpoints folder or one step's folder; a variables checkpoint (converted release
-      weights); a released .pth file (needs torch).
+      weights); a weights file; a released .pth file (needs torch). None with `baseline`.
+    baseline: instead of a network, score a classical method of `srh_jax.baselines.METHODS`
+      ("sgbm") through the same protocol.
     output_dir: where to write (created).
     num_images: -1 for the whole split, else that many evenly spaced images.
     save_predictions: also write each prediction.
@@ -172,14 +179,19 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
   """
   check_model_config(config)
   max_disp = eval_max_disp(config)
-  variables, model_config = checkpoints.load_variables(checkpoint)
-  if model_config.get("aggregation", config.model.aggregation) != config.model.aggregation:
-    raise ValueError(f"{checkpoint} holds an aggregation {model_config['aggregation']!r} model but "
-                     f"config.model.aggregation is {config.model.aggregation!r}")
-  try:
-    step = checkpoints.training_step(checkpoint)
-  except FileNotFoundError:
-    step = None  # a variables checkpoint or a .pth file
+  if baseline is not None:
+    predict, method = baselines.predictor(baseline, max_disp), baselines.describe(baseline)
+  else:
+    variables, model_config = checkpoints.load_variables(checkpoint)
+    if model_config.get("aggregation", config.model.aggregation) != config.model.aggregation:
+      raise ValueError(f"{checkpoint} holds an aggregation {model_config['aggregation']!r} model "
+                       f"but config.model.aggregation is {config.model.aggregation!r}")
+    try:
+      step = checkpoints.training_step(checkpoint)
+    except FileNotFoundError:
+      step = None  # a variables checkpoint, a weights file or a .pth file
+    predict = network_predictor(variables, dict(config.model), max_disp)
+    method = {"checkpoint": os.path.abspath(checkpoint), "checkpoint_step": step}
   dataset = datasets.build(config.data, config.eval_split)
   os.makedirs(output_dir, exist_ok=True)
   prediction_dir = os.path.join(output_dir, "predictions")
@@ -192,15 +204,13 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, num_images=-1, save_p
     io.write_pfm(stem + ".pfm", prediction)
     visualize.write_png(stem + ".png", visualize.colorize_disparity(prediction, 0, max_disp))
 
-  logging.info("Evaluating %s (step %s) on %s/%s, max_disp %d", checkpoint, step,
-               config.data.name, config.eval_split, max_disp)
-  accumulator = evaluate(variables, dataset, model_options=dict(config.model), max_disp=max_disp,
-                         num_images=num_images, on_prediction=save if save_predictions else None,
-                         progress=progress)
+  logging.info("Evaluating %s on %s/%s, max_disp %d", method, config.data.name,
+               config.eval_split, max_disp)
+  accumulator = evaluate(predict, dataset, max_disp=max_disp, num_images=num_images,
+                         on_prediction=save if save_predictions else None, progress=progress)
   summary = summarize(accumulator, dataset=config.data.name, split=config.eval_split,
                       max_disp=max_disp, aggregate=config.eval_aggregate)
-  summary["checkpoint"] = os.path.abspath(checkpoint)
-  summary["checkpoint_step"] = step
+  summary.update(method)
   with open(os.path.join(output_dir, "metrics.json"), "w") as f:
     json.dump(summary, f, indent=2)
   write_per_image_csv(os.path.join(output_dir, "per_image.csv"), accumulator.records)
@@ -232,10 +242,9 @@ def evaluate_and_log(config, variables, dataset, split, step, writer, workdir):
     if i < config.num_eval_images_to_log:
       logged[i] = (sample, prediction)
 
-  accumulator = evaluate(
-      variables, dataset, model_options=dict(config.model),
-      max_disp=max_disp, num_images=config.num_eval_images, on_prediction=keep_images,
-      progress=False)
+  accumulator = evaluate(network_predictor(variables, dict(config.model), max_disp), dataset,
+                         max_disp=max_disp, num_images=config.num_eval_images,
+                         on_prediction=keep_images, progress=False)
   summary = summarize(accumulator, dataset=config.data.name, split=split, max_disp=max_disp,
                       aggregate=config.eval_aggregate)
   if jax.process_index() == 0:

@@ -134,7 +134,6 @@ def predict_cases(root):
                                   "--out", j("out")]),
       ("no outputs", [*pair, *run]),
       ("--color_scale abc", [*pair, "--color", "--color_scale", "abc", *run]),
-      ("no weights", [*pair, "--pfm", "--out", j("out")]),
       ("valid: 1 pixel high", [j("thin", "L", "h1.png"), j("thin", "R", "h1.png"), "--pfm",
                                "--color", *run]),
       ("valid: 1 pixel wide", [j("thin", "L", "w1.png"), j("thin", "R", "w1.png"), "--npy",

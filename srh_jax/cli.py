@@ -26,6 +26,7 @@ import numpy as np
 from srh_jax import checkpoints
 from srh_jax import geometry
 from srh_jax import inference
+from srh_jax import pretrained
 from srh_jax import visualize
 from srh_jax.data import io
 from srh_jax.models import srhnet
@@ -117,10 +118,11 @@ def _parse_args(argv):
       "1 px get a warning. The first pair of each size includes compilation time.")
   parser.add_argument("left", help="left image, folder of left images, or glob pattern")
   parser.add_argument("right", help="right image, folder of right images, or glob pattern")
-  weights = parser.add_mutually_exclusive_group(required=True)
+  weights = parser.add_mutually_exclusive_group()
   weights.add_argument("--checkpoint", help="a training run's workdir or checkpoint folder, a "
                        "variables checkpoint (python -m srh_jax.checkpoints converts a .pth), "
-                       "or a released PyTorch .pth file (needs torch)")
+                       "a weights file, or a released PyTorch .pth file (needs torch); default: "
+                       "the weights shipped with the package (srh_jax.pretrained)")
   weights.add_argument("--random_init", type=int, metavar="SEED",
                        help="random weights: for timing and memory checks only")
   parser.add_argument("--max_disp", type=int,
@@ -175,9 +177,11 @@ def _parse_args(argv):
 
 
 def _load_weights(args):
-  """(variables, model_config) from --checkpoint or --random_init."""
+  """(variables, model_config) from --checkpoint, --random_init or the shipped weights."""
   if args.random_init is not None:
     return inference.random_variables(args.random_init), {"aggregation": "srh"}
+  if args.checkpoint is None:
+    return pretrained.load()
   try:
     return checkpoints.load_variables(args.checkpoint)
   except (OSError, ValueError):

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from srh_jax import checkpoints
 from srh_jax import inference
+from srh_jax import pretrained
 from srh_jax.data import transforms
 from srh_jax.models import srhnet
 
@@ -72,9 +73,10 @@ def main(argv=None):
   parser = argparse.ArgumentParser(prog="python -m srh_jax.export",
                                    description=__doc__.split("\n\n")[0])
   parser.add_argument("out", help="file to write the serialised function to")
-  parser.add_argument("--checkpoint", required=True,
-                      help="a variables checkpoint, a training run's workdir / checkpoint, or a "
-                      "released .pth file (needs torch)")
+  parser.add_argument("--checkpoint",
+                      help="a variables checkpoint, a training run's workdir / checkpoint, a "
+                      "weights file or a released .pth file (needs torch); default: the weights "
+                      "shipped with the package (srh_jax.pretrained)")
   parser.add_argument("--height", type=int, required=True, help="image height")
   parser.add_argument("--width", type=int, required=True, help="image width")
   parser.add_argument("--max_disp", type=int, required=True, help="disparity range, multiple of 4")
@@ -87,7 +89,8 @@ def main(argv=None):
     srhnet.check_max_disp(args.max_disp, "--max_disp")
   except ValueError as e:
     parser.error(str(e))
-  variables, model_config = checkpoints.load_variables(args.checkpoint)
+  variables, model_config = (checkpoints.load_variables(args.checkpoint) if args.checkpoint
+                             else pretrained.load())
   exported = export(variables, args.height, args.width, args.max_disp,
                     platforms=args.platforms.split(","), regression=args.regression,
                     aggregation=model_config.get("aggregation", "srh"))

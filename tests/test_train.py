@@ -31,6 +31,8 @@ def _tiny_config(num_samples):
   config.data.synthetic_width = 256  # = the crop: no random crop, each sample is one fixed batch
   config.data.synthetic_length = num_samples
   config.data.synthetic_val_length = 1
+  # Without the view-dependent photometry the two pairs are learnt within the few steps here.
+  config.data.synthetic_photometry = False
   config.crop_size = (256, 256)
   config.batch_size = 1
   config.num_train_steps = NUM_STEPS
@@ -40,6 +42,7 @@ def _tiny_config(num_samples):
   config.eval_every_steps = 0  # only at the end
   config.num_eval_images = 1
   config.num_eval_images_to_log = 1
+  config.extra_eval_splits = ("val_ood",)
   config.progress_bar = False
   return config
 
@@ -72,8 +75,10 @@ def test_loss_goes_down_and_everything_is_logged(reference_run):
   assert int(state.step) == NUM_STEPS
   saved = os.listdir(os.path.join(workdir, "checkpoints"))
   assert sorted(int(n) for n in saved if n.isdigit()) == [2, 4]
-  (evaluation,) = _records(workdir, "eval_metrics.jsonl")
-  assert evaluation["step"] == NUM_STEPS and np.isfinite(evaluation["epe"])
+  evaluations = _records(workdir, "eval_metrics.jsonl")
+  assert [(r["step"], r["split"]) for r in evaluations] == [(NUM_STEPS, "val"),
+                                                             (NUM_STEPS, "val_ood")]
+  assert all(np.isfinite(r["epe"]) for r in evaluations)
   events = os.listdir(os.path.join(workdir, "tensorboard"))
   assert any(name.startswith("events.out.tfevents") for name in events)
 
@@ -199,6 +204,7 @@ def test_missing_dataset_root_names_the_config_field(tmp_path):
   config = _tiny_config(num_samples=1)
   config.data.name = "kitti2015"
   config.data.root = str(tmp_path / "nowhere")
+  config.extra_eval_splits = ()  # val_ood is synthetic data's only
   with pytest.raises(FileNotFoundError, match="data.root"):
     train_lib.train_and_evaluate(config, str(tmp_path / "work"))
 

@@ -7,8 +7,8 @@ A release checkpoint is a dict whose 'state_dict' holds the keys of
 srh_jax/reference/srhnet_pytorch_state_dict.txt, each prefixed 'module.' (saved from
 DataParallel). The conversion moves convolution weights from (out, in, kh, kw) to
 (kh, kw, in, out); transposed-convolution weights from (in, out, kh, kw) to
-(kh, kw, in, out), unflipped, since `layers.conv_transpose` flips the kernel itself;
-BatchNorm running statistics to `batch_stats`. The heads (SPEC rows 9 and 16):
+(kh, kw, in, out), unflipped, since `ops.conv.conv_transpose` flips the kernel itself;
+BatchNorm running statistics to `batch_stats`. The heads (as the release's forward applies them):
 `gru_f.cov_prob1` becomes `aggregator/head1`, applied to rem1 (the first hourglass), whose
 output is the first training disparity and is not computed in evaluation;
 `gru_f.cov_prob` (no suffix) becomes `aggregator/head2`, applied to g (the second

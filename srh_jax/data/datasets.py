@@ -27,8 +27,9 @@ lists its fields with their defaults:
   sceneflow_val_size: val = this many FlyingThings3D TEST pairs, evenly spaced in sorted order
     (0 = all of TEST). test = all 4,370 TEST pairs.
   kitti_gt: "occ" (all pixels) or "noc" (non-occluded only) ground truth.
-  kitti_val_holdout: if True, train excludes the validation images of DATA.md; if False, train is
-    all 200 (2015) / 194 (2012) training pairs, as for a benchmark submission.
+  kitti_val_holdout: if True, train excludes the fixed validation ids (`folders.KITTI2015_VAL`
+    / `KITTI2012_VAL`, the split used in the literature); if False, train is all 200 (2015) /
+    194 (2012) training pairs, as for a benchmark submission.
   middlebury_resolution: "Q", "H", "F" (MiddEval3) or "full" (2014 full-size, perfect calibration).
   synthetic_seed, synthetic_length, synthetic_val_length, synthetic_height, synthetic_width,
     synthetic_max_disp, synthetic_integer_disparity, synthetic_photometry, synthetic_noise_std:
@@ -43,7 +44,7 @@ Splits:
     validation that predicts transfer better than val does.
   sceneflow: train = FlyingThings3D TRAIN + Driving + Monkaa (35,454); val, test = FlyingThings3D
     TEST (see sceneflow_val_size). flyingthings_subset: train = train/, val and test = val/.
-  kitti: train, val = the reproducible split of DATA.md; test = testing/ (no ground truth).
+  kitti: train, val = the fixed split of `folders.KITTI2015_VAL` / `KITTI2012_VAL`; test = testing/ (no ground truth).
   middlebury, eth3d: train and val = the training scenes (the usual evaluation set); test = the
     benchmark's test scenes (no ground truth). folder: every split is the whole folder unless
     <root>/<split>/ exists.

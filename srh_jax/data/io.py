@@ -1,6 +1,6 @@
 """Readers and writers for the file formats stereo datasets use.
 
-Formats (see DATA.md):
+Formats:
   * PFM: float32 images, 1 (`Pf`) or 3 (`PF`) channels, either byte order, rows stored
     bottom-to-top. Scene Flow, Middlebury and ETH3D store disparity in it; +inf marks pixels
     without ground truth.

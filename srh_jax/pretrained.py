@@ -56,7 +56,9 @@ def save(path, variables, model_config, provenance):
 def _read(path):
   path = pathlib.Path(path)
   if not path.is_file():
-    raise FileNotFoundError(f"weights file {path} does not exist")
+    shipped = " (this version of srh-jax ships no weights yet: pass a checkpoint)"
+    raise FileNotFoundError(f"weights file {path} does not exist"
+                            f"{shipped if path == WEIGHTS else ''}")
   try:
     with np.load(path, allow_pickle=False) as data:
       contents = {k: data[k] for k in data.files}

@@ -212,7 +212,7 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_im
                       max_disp=max_disp, aggregate=config.eval_aggregate)
   summary.update(method)
   with open(os.path.join(output_dir, "metrics.json"), "w") as f:
-    json.dump(summary, f, indent=2)
+    json.dump(run_log.finite(summary), f, indent=2, allow_nan=False)
   write_per_image_csv(os.path.join(output_dir, "per_image.csv"), accumulator.records)
   return summary
 

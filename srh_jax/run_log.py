@@ -17,11 +17,21 @@ import os
 from absl import logging
 
 
+def finite(value):
+  """`value` (nested dicts, lists and numbers) with every non-finite float replaced by None,
+  so that `json.dumps(..., allow_nan=False)` writes strict JSON."""
+  if isinstance(value, dict):
+    return {k: finite(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [finite(v) for v in value]
+  if isinstance(value, float) and not math.isfinite(value):
+    return None
+  return value
+
+
 def _line(record):
   """A record as one line of strict JSON; non-finite floats (older logs hold them too) as null."""
-  finite = {k: None if isinstance(v, float) and not math.isfinite(v) else v
-            for k, v in record.items()}
-  return json.dumps(finite, allow_nan=False) + "\n"
+  return json.dumps(finite(record), allow_nan=False) + "\n"
 
 
 def append(path, record):

@@ -64,3 +64,10 @@ def test_missing_log_reads_empty(tmp_path):
   assert run_log.read(str(tmp_path / "none.jsonl")) == []
   run_log.truncate(str(tmp_path / "none.jsonl"), 5)
   assert not os.listdir(tmp_path)
+
+
+def test_finite_replaces_nested_non_finite_values():
+  value = {"epe": float("nan"), "pooled": {"bad1": float("inf"), "ok": 1.5},
+           "list": [1.0, float("-inf")], "name": "x", "n": 3}
+  assert run_log.finite(value) == {"epe": None, "pooled": {"bad1": None, "ok": 1.5},
+                                   "list": [1.0, None], "name": "x", "n": 3}

@@ -9,15 +9,13 @@ what they score is the README's model card; the file records its own provenance 
 
 Packaging them from a training run (the recipe is configs/pretrain.py):
 
-  python -m srh_jax.pretrained --checkpoint RUN_WORKDIR --out srh_jax/weights/srhnet_synthetic.npz
+  python -m srh_jax.package_weights --checkpoint RUN_WORKDIR
 
 Format: one .npz file holding every leaf of "params" and "batch_stats" under its '/'-joined
 path ("params/feature/firstconv_0/conv/kernel", ...) and "meta", a JSON string with the format
 name, the model fields (`checkpoints.MODEL_FIELDS`) and the provenance.
 """
 
-import argparse
-import datetime
 import json
 import os
 import pathlib
@@ -97,31 +95,3 @@ def load(path=WEIGHTS):
 def info(path=WEIGHTS):
   """The provenance dict a weights file records (training run, step, validation figures)."""
   return _read(path)[1]["provenance"]
-
-
-def main(argv=None):
-  """Packages a training run's variables as a weights file."""
-  from srh_jax import checkpoints  # pylint: disable=import-outside-toplevel
-
-  parser = argparse.ArgumentParser(description="Package a training checkpoint's weights.")
-  parser.add_argument("--checkpoint", required=True,
-                      help="a training workdir (its latest step) or one step's folder")
-  parser.add_argument("--out", default=str(WEIGHTS), help="the .npz file to write")
-  parser.add_argument("--note", default="", help="free text kept in the provenance")
-  args = parser.parse_args(argv)
-  variables, model_config = checkpoints.load_variables(args.checkpoint)
-  config = checkpoints.load_config(args.checkpoint)
-  provenance = {
-      "checkpoint": os.path.abspath(args.checkpoint),
-      "step": checkpoints.training_step(args.checkpoint),
-      "packaged": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-      "config": config,
-      "note": args.note,
-  }
-  save(args.out, variables, model_config, provenance)
-  print(f"wrote {args.out} ({os.path.getsize(args.out) / 2**20:.1f} MiB), step "
-        f"{provenance['step']}")
-
-
-if __name__ == "__main__":
-  main()

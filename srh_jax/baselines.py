@@ -78,18 +78,24 @@ def sgbm(left, right, *, max_disp=192):
   return fill_invalid(disparity, raw >= 0)
 
 
-METHODS = {"sgbm": sgbm}
+# name -> (function, its fixed parameters).
+METHODS = {"sgbm": (sgbm, SGBM_PARAMETERS)}
+
+
+def _method(name):
+  if name not in METHODS:
+    raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(METHODS)}")
+  return METHODS[name]
 
 
 def predictor(name, max_disp):
   """predict(left, right) -> (H, W) disparity of the baseline `name` (a key of METHODS)."""
-  if name not in METHODS:
-    raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(METHODS)}")
-  return lambda left, right: METHODS[name](left, right, max_disp=max_disp)
+  function, _ = _method(name)
+  return lambda left, right: function(left, right, max_disp=max_disp)
 
 
 def describe(name):
   """What metrics.json records of the baseline: its name and parameters."""
-  parameters = {k: int(v) for k, v in SGBM_PARAMETERS.items()}
-  return {"method": f"baseline {name}", "parameters": parameters,
+  _, parameters = _method(name)
+  return {"method": f"baseline {name}", "parameters": {k: int(v) for k, v in parameters.items()},
           "holes": "filled per row with the smaller neighbouring valid disparity"}

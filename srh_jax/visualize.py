@@ -6,6 +6,7 @@
   visualize.write_mask(path, agree)                                     # 255 / 0 grey PNG
   visualize.plot_sparsification(path, fractions, {"confidence": curve, "oracle": oracle})
   visualize.reliability_figure(path, left, disparity, confidence, agree, max_disp)
+  visualize.comparison_figure(path, left, gt, valid, {"SRH-Net": (disparity, "EPE 1.2 px")}, 192)
 """
 
 import cv2
@@ -146,6 +147,39 @@ def reliability_figure(path, left, disparity, confidence, agree, max_disp, title
   for ax, name in zip(axes, ("left image", "disparity", "confidence",
                              f"left-right check ({100 * np.mean(agree):.0f} % agree)")):
     ax.set_title(name)
+    ax.axis("off")
+  if title:
+    fig.suptitle(title)
+  fig.savefig(path)
+
+
+def comparison_figure(path, left, gt, valid, predictions, max_disp, title=None):
+  """Writes a pair's left image and ground truth, then each method's disparity and error, as PNG.
+
+  Args:
+    path: the PNG to write.
+    left: uint8 (H, W, 3) RGB left image.
+    gt: (H, W) ground-truth disparity; valid: (H, W) bool, where it exists.
+    predictions: {method name: ((H, W) disparity, caption)}, drawn one row each in order; the
+      caption (e.g. its EPE and bad-2) follows the name.
+    max_disp: the top of the disparity colour scale (shared by every panel).
+    title: optional figure title.
+  """
+  h, w = np.shape(gt)
+  rows = 1 + len(predictions)
+  fig = matplotlib.figure.Figure(figsize=(2 * 4.0, rows * 4.0 * h / w + 0.8), dpi=100,
+                                 layout="constrained")
+  axes = fig.subplots(rows, 2, squeeze=False)
+  axes[0, 0].imshow(left)
+  axes[0, 0].set_title("left image")
+  axes[0, 1].imshow(np.where(valid, gt, np.nan), cmap="magma", vmin=0, vmax=max_disp)
+  axes[0, 1].set_title("ground truth")
+  for row, (name, (disparity, caption)) in enumerate(predictions.items(), start=1):
+    axes[row, 0].imshow(disparity, cmap="magma", vmin=0, vmax=max_disp)
+    axes[row, 0].set_title(f"{name}: {caption}")
+    axes[row, 1].imshow(colorize_error(disparity, gt, valid))
+    axes[row, 1].set_title(f"{name}: error (warm: over 3 px and 5 %)")
+  for ax in axes.flat:
     ax.axis("off")
   if title:
     fig.suptitle(title)

@@ -2,21 +2,20 @@
 
 The input: process p of P, loading B / P rows, gets exactly the rows p, p + P, ... of what one
 process loading B rows gets. The config fields of `jax.distributed.initialize`, checked before
-anything runs. Then end to end, a tiny synthetic config (256x256, D = 16, global batch 2, no
-evaluation): two processes with one CPU device and one row of every batch each (gloo between
-them), killed after two steps and restarted in both processes, resume at their newest complete
-checkpoint and train as one process with batch 2 does, to float32 reduction order. (A resume
-that restarted the data, rather than continuing it, gives losses 10 % or more apart; the exact
-restoration of the whole train state is tests/test_train.py's, through the same Checkpointer.)
-The subprocesses share a persistent compilation cache, so that the restarted processes do not
-compile again.
+anything runs. Then end to end, tests/tiny_training.py's config at global batch 2 (XLA's
+convolutions, no rematerialisation): two processes with one CPU device and one row of every
+batch each (gloo between them), killed once the checkpoint of step 1 is complete and restarted
+in both processes, resume at their newest complete checkpoint and train as one process with
+batch 2 does, to float32 reduction order. (A resume that restarted the data, rather than
+continuing it, gives losses 10 % or more apart; the exact restoration of the whole train state
+is tests/test_train.py's, through the same Checkpointer.) The processes share the session's
+persistent compilation cache, so that the restarted ones do not compile again.
 """
 
 import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 
 import grain
@@ -31,17 +30,14 @@ from srh_jax import sharding
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
+import tiny_training
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-NUM_STEPS = 4
-# The fields passed to train.py (configs/synthetic.py's 256x256 crops). XLA's convolutions in
-# both runs: "auto" would take oneDNN in the one-device run only.
-OVERRIDES = {"max_disp": 16, "data.synthetic_max_disp": 16, "data.synthetic_height": 256,
-             "data.synthetic_width": 256, "data.synthetic_length": 4, "batch_size": 2,
-             "learning_rate": 1e-4, "num_train_steps": NUM_STEPS, "log_every_steps": 1,
-             "checkpoint_every_steps": 1, "keep_checkpoints": NUM_STEPS, "num_eval_images": 0,
-             "progress_bar": False, "model.conv_backend": "xla", "model.remat": "none",
-             "model.remat_features": False}
+NUM_STEPS = 3
+# The changes to tiny_training.FIELDS passed to train.py. XLA's convolutions in both runs:
+# "auto" would take oneDNN in the one-device run only.
+CHANGES = {"data.synthetic_length": 4, "batch_size": 2, "learning_rate": 1e-4,
+           "num_train_steps": NUM_STEPS, "keep_checkpoints": NUM_STEPS,
+           "model.conv_backend": "xla", "model.remat": "none", "model.remat_features": False}
 TIMEOUT = 900  # seconds for one run: compiling the step on two loaded cores takes minutes
 
 
@@ -105,31 +101,18 @@ def _free_port():
     return s.getsockname()[1]
 
 
-def _command(workdir, process_id=None, port=None):
+def _start(workdir, log, process_id=None, port=None):
   """train.py as the README writes it: one process, or process `process_id` of two."""
-  command = [sys.executable, "train.py", "--config=configs/synthetic.py", f"--workdir={workdir}",
-             *(f"--config.{k}={v}" for k, v in OVERRIDES.items())]
-  if process_id is not None:
-    command += ["--config.distributed=True", f"--config.coordinator_address=127.0.0.1:{port}",
-                "--config.num_processes=2", f"--config.process_id={process_id}"]
-  return command
+  if process_id is None:
+    return tiny_training.start_train_py(workdir, log, CHANGES)
+  flags = ["--config.distributed=True", f"--config.coordinator_address=127.0.0.1:{port}",
+           "--config.num_processes=2", f"--config.process_id={process_id}"]
+  return tiny_training.start_train_py(workdir, log, CHANGES, flags)
 
 
-def _start(command, cache, log):
-  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache,
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-  with open(log, "a") as stderr:
-    return subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=stderr)
-
-
-def _start_pair(workdir, cache, logs):
+def _start_pair(workdir, logs):
   port = _free_port()
-  return [_start(_command(workdir, p, port), cache, logs[p]) for p in range(2)]
-
-
-def _tail(log):
-  with open(log) as f:
-    return f.read()[-3000:]
+  return [_start(workdir, logs[p], p, port) for p in range(2)]
 
 
 def _finish(processes, logs):
@@ -139,14 +122,14 @@ def _finish(processes, logs):
     for process in processes:
       process.wait(timeout=max(1, deadline - time.time()))
   except subprocess.TimeoutExpired:
-    pytest.fail("train.py timed out:\n" + "\n".join(_tail(log) for log in logs))
+    pytest.fail("train.py timed out:\n" + "\n".join(tiny_training.tail(log) for log in logs))
   finally:
     for process in processes:
       if process.poll() is None:
         process.kill()
         process.wait()
   for process, log in zip(processes, logs):
-    assert process.returncode == 0, _tail(log)
+    assert process.returncode == 0, tiny_training.tail(log)
 
 
 def _records(workdir):
@@ -160,21 +143,22 @@ def _params(workdir):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
   """One process (batch 2) and two processes (one row each), NUM_STEPS steps each; the
-  two-process run is killed after step 2 and restarted. Returns the two workdirs, the
-  two-process logs and the newest complete checkpoint the restart found."""
+  two-process run is killed once its checkpoint of step 1 is complete, and restarted. Returns
+  the two workdirs, the two-process logs and the newest complete checkpoint the restart found."""
   root = tmp_path_factory.mktemp("multihost")
-  cache = str(root / "jax_cache")
   single, pair = str(root / "single"), str(root / "pair")
   logs = [str(root / f"pair_{p}.log") for p in range(2)]
   single_log = str(root / "single.log")
-  reference = _start(_command(single), cache, single_log)
-  processes = _start_pair(pair, cache, logs)
+  reference = _start(single, single_log)
+  processes = _start_pair(pair, logs)
+  ckpt_dir = os.path.join(pair, "checkpoints")
   deadline = time.time() + TIMEOUT
-  while len(_records(pair)) < 2:
+  while not os.path.isdir(os.path.join(ckpt_dir, "1")):  # orbax renames it when complete
     if any(p.poll() is not None for p in processes) or time.time() > deadline:
       for p in processes + [reference]:
         p.kill()
-      pytest.fail("the run ended or timed out before step 2:\n" + _tail(logs[0]))
+      pytest.fail("the run ended or timed out before its checkpoint of step 1:\n" +
+                  tiny_training.tail(logs[0]))
     time.sleep(0.01)
   # Process 1 dies; a scheduler then ends the job's other task (left alone, it would wait
   # for JAX's coordination service to notice the missing heartbeats, 100 s).
@@ -182,18 +166,17 @@ def runs(tmp_path_factory):
   processes[1].wait()
   processes[0].send_signal(signal.SIGKILL)
   processes[0].wait()
-  ckpt_dir = os.path.join(pair, "checkpoints")
   complete = [int(n) for n in os.listdir(ckpt_dir) if n.isdigit()]
   assert complete and max(complete) < NUM_STEPS
-  _finish(_start_pair(pair, cache, logs) + [reference], logs + [single_log])
+  _finish(_start_pair(pair, logs) + [reference], logs + [single_log])
   return single, pair, logs, max(complete)
 
 
 def test_killed_two_process_run_resumes_in_both_at_the_last_checkpoint(runs):
   _, pair, logs, newest = runs
   for log in logs:
-    assert f"at step {newest}" in _tail(log)  # "Resumed from ... at step N", in both
-    assert "Training srh on 2 devices" in _tail(log)  # one mesh over both processes
+    assert f"at step {newest}" in tiny_training.tail(log)  # "Resumed from ... at step N", in both
+    assert "Training srh on 2 devices" in tiny_training.tail(log)  # one mesh over both processes
   assert [r["step"] for r in _records(pair)] == list(range(1, NUM_STEPS + 1))
 
 
@@ -208,13 +191,15 @@ def test_two_processes_train_as_one_with_the_same_global_batch(runs):
   # device, the batch's two rows swapped: 0.8% of the gradient's norm; two devices: 0.4%), and
   # Adam's steps are about learning_rate * sign(gradient): the components whose gradient is
   # within that noise of 0 step the other way, and the runs drift apart from step 2 on (at
-  # learning rate 1e-4, measured on this machine: losses 5e-4 apart at step 4; at 2e-3, 7%).
-  # The four steps' losses, each of another batch, are 10% or more apart.
+  # learning rate 1e-4, measured on this machine: losses 7e-4 apart at step 3 and 5e-4 at step 4
+  # of a longer run; at 2e-3, 7% at step 4).
+  # The steps' losses, each of another batch, are 10% or more apart.
   for a, b in zip(one, two):
     np.testing.assert_allclose(b["loss"], a["loss"], rtol=3e-3, err_msg=f"step {a['step']}")
-  assert len({round(r["loss"], 2) for r in one}) == NUM_STEPS  # four batches, not one repeated
-  # The parameters: the same three updates after step 1 up to that drift (measured: 0.24 of
-  # the updates' norm); updates from other batches would differ by about their own norm.
+  assert len({round(r["loss"], 2) for r in one}) == NUM_STEPS  # not one batch repeated
+  # The parameters: the same updates after step 1 up to that drift (measured: 0.18 of the two
+  # updates' norm; 0.24 of three); updates from other batches would differ by about their own
+  # norm.
   start = jax.tree.leaves(_params(os.path.join(single, "checkpoints", "1")))
   final_one, final_two = jax.tree.leaves(_params(single)), jax.tree.leaves(_params(pair))
   norm = lambda leaves: np.sqrt(sum(np.sum(np.square(x)) for x in leaves))

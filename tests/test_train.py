@@ -1,7 +1,9 @@
-"""End-to-end tests of srh_jax/train_lib.py on a tiny synthetic config (256x256, batch 1, D = 16).
+"""End-to-end tests of srh_jax/train_lib.py on tests/tiny_training.py's config (256x256, batch 1,
+D = 16).
 
 The compiled train step is shared by every run of this module (train_lib builds it once per
-setup), so the cost is one compilation plus a handful of steps.
+setup) and, through the session's persistent compilation cache, with tests/test_train_faults.py,
+so the cost is one compilation plus a handful of steps.
 """
 
 import json
@@ -15,36 +17,26 @@ import jax
 import numpy as np
 import pytest
 
-from configs import synthetic
 from srh_jax import checkpoints
 from srh_jax import train_lib
 from srh_jax import train_step
+import tiny_training
 
 NUM_STEPS = 4
 
 
 def _tiny_config(num_samples):
-  config = synthetic.get_config()
-  config.max_disp = 16
-  config.data.synthetic_max_disp = 16
-  config.data.synthetic_height = 256
-  config.data.synthetic_width = 256  # = the crop: no random crop, each sample is one fixed batch
-  config.data.synthetic_length = num_samples
-  config.data.synthetic_val_length = 1
-  # Without the view-dependent photometry the two pairs are learnt within the few steps here.
-  config.data.synthetic_photometry = False
-  config.crop_size = (256, 256)
-  config.batch_size = 1
-  config.num_train_steps = NUM_STEPS
-  config.learning_rate = 2e-3
-  config.log_every_steps = 1
-  config.checkpoint_every_steps = 2
-  config.eval_every_steps = 0  # only at the end
-  config.num_eval_images = 1
-  config.num_eval_images_to_log = 1
-  config.extra_eval_splits = ("val_ood",)
-  config.progress_bar = False
-  return config
+  return tiny_training.config({
+      "data.synthetic_length": num_samples,
+      "data.synthetic_val_length": 1,
+      # Without the view-dependent photometry the two pairs are learnt within the few steps here.
+      "data.synthetic_photometry": False,
+      "num_train_steps": NUM_STEPS,
+      "checkpoint_every_steps": 2,
+      "eval_every_steps": 0,  # only at the end
+      "num_eval_images": 1,
+      "num_eval_images_to_log": 1,
+      "extra_eval_splits": ("val_ood",)})
 
 
 def _records(workdir, name="metrics.jsonl"):

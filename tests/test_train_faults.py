@@ -1,43 +1,29 @@
 """Fault injection into the training loop: a diverging update, a torn log, SIGTERM, SIGKILL.
 
-A tiny synthetic config (256x256, batch 1, D = 16, no evaluation). In this process one setup
-is compiled at a normal learning rate and one at 1e39; the subprocesses (train.py, as a user
-runs it) share a persistent compilation cache, so the second of them does not compile again.
+tests/tiny_training.py's config, in this process and in train.py as a user runs it: one train
+step for all of them (tests/test_train.py's too), through the session's persistent compilation
+cache; the faults are injected into its inputs, not into the program.
 """
 
 import json
 import logging
 import os
 import signal
-import subprocess
-import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
-from configs import synthetic
 from srh_jax import checkpoints
 from srh_jax import train_lib
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# The fields the subprocesses pass to train.py; the same config runs in this process.
-OVERRIDES = {"max_disp": 16, "data.synthetic_max_disp": 16, "data.synthetic_height": 256,
-             "data.synthetic_width": 256, "data.synthetic_length": 2, "crop_size": (256, 256),
-             "batch_size": 1, "learning_rate": 2e-3, "log_every_steps": 1,
-             "checkpoint_every_steps": 1, "num_eval_images": 0, "progress_bar": False}
+import tiny_training
 
 
 def _config(num_train_steps, **changes):
-  config = synthetic.get_config()
-  for key, value in {**OVERRIDES, "num_train_steps": num_train_steps, **changes}.items():
-    *parents, name = key.split(".")
-    node = config
-    for parent in parents:
-      node = node[parent]
-    node[name] = value
-  return config
+  return tiny_training.config({"num_train_steps": num_train_steps, **changes})
 
 
 def _strict_records(workdir):
@@ -59,14 +45,31 @@ def _all_finite(variables):
   return all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(variables))
 
 
-def test_diverging_update_keeps_a_finite_checkpoint_and_a_torn_log_resumes(tmp_path, caplog):
+def _with_exploded_moments(restore):
+  """`Checkpointer.restore`, its state's Adam first moments set to float32's largest value."""
+  def restore_exploded(self, abstract_state, step=None):
+    state, config, data_state = restore(self, abstract_state, step)
+    mu = optax.tree_utils.tree_get(state.opt_state, "mu")
+    huge = jax.tree.map(lambda m: jnp.full_like(m, np.finfo(np.float32).max), mu)
+    return state.replace(opt_state=optax.tree_utils.tree_set(state.opt_state, mu=huge)), \
+        config, data_state
+  return restore_exploded
+
+
+def test_diverging_update_keeps_a_finite_checkpoint_and_a_torn_log_resumes(tmp_path, caplog,
+                                                                            monkeypatch):
   workdir = str(tmp_path)
   train_lib.train_and_evaluate(_config(1), workdir)
-  # At 1e39 the first update overflows the parameters while the loss and gradient computed
-  # before it are finite: step 2 must not be saved.
+  # Resumed with moments that explode: the update of step 2, learning_rate * mu / (1 - b1^2)
+  # / (sqrt(nu) + eps), overflows the parameters (to -inf) while the loss and gradient
+  # computed before it are finite (the same compiled step; the checkpoint on disk is left
+  # alone): step 2 must not be saved.
+  monkeypatch.setattr(checkpoints.Checkpointer, "restore",
+                      _with_exploded_moments(checkpoints.Checkpointer.restore))
   with pytest.raises(FloatingPointError, match=r"non-finite parameters or BatchNorm statistics "
                      r"after the update at step 2; stopping without saving: .*\(step 1\) is kept"):
-    train_lib.train_and_evaluate(_config(3, learning_rate=1e39), workdir)
+    train_lib.train_and_evaluate(_config(3), workdir)
+  monkeypatch.undo()
   assert _latest_step(workdir) == 1
   assert _all_finite(checkpoints.load_variables(workdir)[0])
 
@@ -82,29 +85,17 @@ def test_diverging_update_keeps_a_finite_checkpoint_and_a_torn_log_resumes(tmp_p
   assert all(np.isfinite(r["loss"]) for r in records)
 
 
-def _train_py(workdir, cache, log):
+def _train_py(workdir, log):
   """train.py on the tiny config for many steps; its log (stderr) goes to the file `log`."""
-  overrides = {**OVERRIDES, "num_train_steps": 1000}
-  del overrides["crop_size"]  # synthetic.py's own, and a tuple flag would need quoting
-  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache,
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-  with open(log, "w") as stderr:
-    return subprocess.Popen(
-        [sys.executable, "train.py", "--config=configs/synthetic.py", f"--workdir={workdir}",
-         *(f"--config.{k}={v}" for k, v in overrides.items())],
-        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=stderr)
-
-
-def _tail(log):
-  with open(log) as f:
-    return f.read()[-3000:]
+  return tiny_training.start_train_py(workdir, log, {"num_train_steps": 1000})
 
 
 def _wait_for(condition, process, log, timeout, what):
   deadline = time.time() + timeout
   while not condition():
     if process.poll() is not None:
-      pytest.fail(f"train.py exited with {process.returncode} before {what}:\n{_tail(log)}")
+      pytest.fail(f"train.py exited with {process.returncode} before {what}:\n" +
+                  tiny_training.tail(log))
     if time.time() > deadline:
       process.kill()
       pytest.fail(f"timed out waiting for {what}")
@@ -120,20 +111,20 @@ def _logged_steps(workdir):
 
 
 def test_sigterm_exits_143_after_saving_and_sigkill_during_a_save_resumes(tmp_path):
-  workdir, cache = str(tmp_path / "run"), str(tmp_path / "jax_cache")
+  workdir = str(tmp_path / "run")
   ckpt_dir, log = os.path.join(workdir, "checkpoints"), str(tmp_path / "train.log")
 
-  process = _train_py(workdir, cache, log)
+  process = _train_py(workdir, log)
   _wait_for(lambda: _logged_steps(workdir) >= 1, process, log, 600, "the first step")
   process.send_signal(signal.SIGTERM)
   process.wait(timeout=300)
-  assert process.returncode == 128 + signal.SIGTERM, _tail(log)
-  assert "stopped by SIGTERM at step" in _tail(log)
+  assert process.returncode == 128 + signal.SIGTERM, tiny_training.tail(log)
+  assert "stopped by SIGTERM at step" in tiny_training.tail(log)
   stopped = _latest_step(workdir)
   assert stopped >= 1
 
   # Resumed, then killed while orbax writes a checkpoint (its temporary folder exists).
-  process = _train_py(workdir, cache, log)
+  process = _train_py(workdir, log)
   def saving():
     names = os.listdir(ckpt_dir) if os.path.isdir(ckpt_dir) else []
     return any(".orbax-checkpoint-tmp" in n and int(n.split(".")[0]) > stopped for n in names)

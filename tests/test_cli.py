@@ -9,14 +9,12 @@ import os
 import re
 import subprocess
 import sys
-import warnings
 
 import cv2
 import numpy as np
 import pytest
 
 from srh_jax import cli
-from srh_jax import geometry
 from srh_jax import inference
 from srh_jax import visualize
 from srh_jax.data import io
@@ -26,19 +24,9 @@ H, W, MAX_DISP = 200, 250, 16
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _texture(seed, h=H + 40, w=W + 50):
-  """A blocky, slightly blurred colour texture: plenty of ORB corners."""
-  rng = np.random.default_rng(seed)
-  blocks = rng.integers(0, 256, (h // 8 + 1, w // 8 + 1, 3)).astype(np.uint8)
-  image = cv2.resize(blocks, (blocks.shape[1] * 8, blocks.shape[0] * 8),
-                     interpolation=cv2.INTER_NEAREST)
-  return cv2.GaussianBlur(image, (3, 3), 0)[:h, :w]
-
-
-def _pair(seed, dy=0, dx=3):
-  """(left, right) of size H x W: right(x, y) = left(x + dx, y + dy)."""
-  big = _texture(seed)
-  return big[20:20 + H, 20:20 + W], big[20 + dy:20 + dy + H, 20 + dx:20 + dx + W]
+def _pair(seed, dy=0):
+  """(left, right) of size H x W: right(x, y) = left(x + 3, y + dy)."""
+  return test_geometry.texture_pair(seed, H, W, dy=dy)
 
 
 def _write_rgb(path, image):
@@ -48,25 +36,6 @@ def _write_rgb(path, image):
 
 def _run(args):
   cli.main([str(a) for a in args] + ["--random_init", "0", "--max_disp", str(MAX_DISP)])
-
-
-def test_vertical_misalignment():
-  left, right = _pair(0)
-  assert geometry.vertical_misalignment(left, right) == pytest.approx(0.0, abs=0.25)
-  left, right = _pair(0, dy=4)
-  assert geometry.vertical_misalignment(left, right) == pytest.approx(4.0, abs=0.25)
-  flat = np.full((H, W, 3), 128, np.uint8)
-  assert geometry.vertical_misalignment(flat, flat) is None  # no features: no estimate
-
-
-def test_warn_if_unrectified():
-  with pytest.warns(UserWarning, match=r"pair7: .*unrectified.* 4\.00 px"):
-    geometry.warn_if_unrectified(*_pair(1, dy=4), "pair7")
-  with warnings.catch_warnings():
-    warnings.simplefilter("error")
-    geometry.warn_if_unrectified(*_pair(1), "pair7")
-    flat = np.full((H, W, 3), 128, np.uint8)
-    geometry.warn_if_unrectified(flat, flat, "flat")  # too few matches: quiet
 
 
 def test_bad_max_disp_is_a_usage_error(capsys):

@@ -1,8 +1,35 @@
-"""Tests for srh_jax/geometry.py: depth and 3D points against hand-computed values, PLY bytes."""
+"""Tests for srh_jax/geometry.py: depth and 3D points against hand-computed values, PLY bytes,
+the rectification check on textures shifted by known offsets."""
 
+import warnings
+
+import cv2
 import numpy as np
+import pytest
 
 from srh_jax import geometry
+
+H, W = 200, 250
+
+
+def texture_pair(seed, height, width, dy=0, dx=3):
+  """Two views of a blocky, slightly blurred colour texture (plenty of ORB corners).
+
+  Args:
+    seed: of the texture.
+    height, width: of each view.
+    dy, dx: the shift between them, right(x, y) = left(x + dx, y + dy).
+
+  Returns:
+    (left, right), uint8 (height, width, 3) RGB.
+  """
+  h, w = height + 40, width + 50
+  rng = np.random.default_rng(seed)
+  blocks = rng.integers(0, 256, (h // 8 + 1, w // 8 + 1, 3)).astype(np.uint8)
+  big = cv2.GaussianBlur(cv2.resize(blocks, (blocks.shape[1] * 8, blocks.shape[0] * 8),
+                                    interpolation=cv2.INTER_NEAREST), (3, 3), 0)[:h, :w]
+  return (big[20:20 + height, 20:20 + width],
+          big[20 + dy:20 + dy + height, 20 + dx:20 + dx + width])
 
 
 def read_ply(path):
@@ -40,3 +67,22 @@ def test_point_cloud_and_ply(tmp_path):
 def test_principal_point_from_calib():
   calib = {"cam0": "[1000.5 0 120.25; 0 1000.5 99.75; 0 0 1]"}
   assert geometry.principal_point(calib) == (120.25, 99.75)
+
+
+def test_vertical_misalignment():
+  left, right = texture_pair(0, H, W)
+  assert geometry.vertical_misalignment(left, right) == pytest.approx(0.0, abs=0.25)
+  left, right = texture_pair(0, H, W, dy=4)
+  assert geometry.vertical_misalignment(left, right) == pytest.approx(4.0, abs=0.25)
+  flat = np.full((H, W, 3), 128, np.uint8)
+  assert geometry.vertical_misalignment(flat, flat) is None  # no features: no estimate
+
+
+def test_warn_if_unrectified():
+  with pytest.warns(UserWarning, match=r"pair7: .*unrectified.* 4\.00 px"):
+    geometry.warn_if_unrectified(*texture_pair(1, H, W, dy=4), "pair7")
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")
+    geometry.warn_if_unrectified(*texture_pair(1, H, W), "pair7")
+    flat = np.full((H, W, 3), 128, np.uint8)
+    geometry.warn_if_unrectified(flat, flat, "flat")  # too few matches: quiet

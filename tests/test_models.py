@@ -18,6 +18,12 @@ def _count(tree):
   return sum(int(np.prod(a.shape)) for a in jax.tree.leaves(tree))
 
 
+def _init_key(seed):
+  """A key for initialisation: XLA:CPU compiles the model's initialisers several times faster
+  from RngBitGenerator keys than from threefry ones (as srh_jax/train_lib.py does)."""
+  return jax.random.key(seed, impl="rbg")
+
+
 class _Sweep(nn.Module):
   """The recurrent sweep on its own, on small feature maps (the full model needs H >= 256)."""
   remat: str = "none"
@@ -37,7 +43,11 @@ def sweep_inputs():
   rng = np.random.default_rng(0)
   fl = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
   fr = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
-  params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(0), fl, fr, 7, True)["params"]
+  # A threefry key, not _init_key: the remat modes' losses below agree to 1e-5 on these
+  # parameters, while on those of RngBitGenerator key 0 the weighted sum cancels further and
+  # they agree to 5e-5 only (measured).
+  params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(0), fl, fr, 7,
+                                                         True)["params"]
   return fl, fr, params
 
 
@@ -45,16 +55,20 @@ def sweep_inputs():
 def test_scan_equals_unrolled_python_loop(step, sweep_inputs):
   fl, fr, _ = sweep_inputs
   num_steps = 7
-  params = _Sweep(step=step).init(jax.random.key(1), fl, fr, num_steps, True)["params"]
-  scanned = _Sweep(step=step).apply({"params": params}, fl, fr, num_steps, True)
+  sweep = _Sweep(step=step)
+  params = jax.jit(sweep.init, static_argnums=(3, 4))(_init_key(1), fl, fr, num_steps, True)
+  params = params["params"]
+  scanned = jax.jit(sweep.apply, static_argnums=(3, 4))({"params": params}, fl, fr, num_steps,
+                                                        True)
 
   step_module = aggregation.SRHStep() if step == "srh" else aggregation.StackedGRUStep()
+  apply_step = jax.jit(step_module.apply, static_argnums=3)  # one compilation for every step
   state = step_module.initial_state(fl)
   padded = cost.pad_right_features(fr, num_steps)
   outs = []
   for i in range(num_steps):
-    state, out = step_module.apply({"params": params["aggregator"]}, state,
-                                   cost.cost_map(fl, padded, i), True)
+    state, out = apply_step({"params": params["aggregator"]}, state,
+                            cost.cost_map(fl, padded, i), True)
     outs.append(out)
   unrolled = tuple(jnp.stack([o[k] for o in outs], axis=1) for k in range(len(outs[0])))
   assert len(scanned) == len(unrolled) == (2 if step == "srh" else 1)
@@ -73,8 +87,8 @@ def test_remat_modes_give_same_outputs_and_gradients(sweep_inputs):
 
   results = {}
   for remat in aggregation.REMAT_MODES:
-    assert jax.tree.structure(
-        _Sweep(remat=remat).init(jax.random.key(0), fl, fr, 7, True)["params"]) == \
+    init = lambda key, r=remat: _Sweep(remat=r).init(key, fl, fr, 7, True)
+    assert jax.tree.structure(jax.eval_shape(init, _init_key(0))["params"]) == \
         jax.tree.structure(params)
     value, grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=2)(
         params, fl, remat)
@@ -135,7 +149,7 @@ def srh_model():
   rng = np.random.default_rng(2)
   left = jnp.asarray(rng.normal(size=(1, SIZE, SIZE, 3)), jnp.float32)
   right = jnp.roll(left, -3, axis=2)
-  variables = jax.jit(model.init)(jax.random.key(0), left, right)
+  variables = jax.jit(model.init)(_init_key(0), left, right)
   disp = jax.jit(model.apply)(variables, left, right)
   return model, variables, left, right, disp
 

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from srh_jax import cli
-from srh_jax import inference
 from srh_jax import visualize
 from srh_jax.data import io
 import test_geometry

@@ -14,6 +14,8 @@ from srh_jax import checkpoints
 from srh_jax import export
 from srh_jax import export_onnx
 from srh_jax import inference
+from srh_jax import pretrained
+from srh_jax.data import synthetic
 
 _MISSING = [name for name in ("jax2onnx", "onnx", "onnxruntime")
             if importlib.util.find_spec(name) is None]
@@ -42,12 +44,39 @@ def test_standardize_matches_float64():
   np.testing.assert_allclose(got, _float64_standardize(image), rtol=1e-6, atol=1e-6)
 
 
+def _random_pair():
+  rng = np.random.default_rng(0)
+  left = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+  return left, np.roll(left, -4, axis=1)
+
+
+def _out_of_style_pair():
+  """The top-left H x W of an out-of-style procedural pair (the validation split's style)."""
+  sample = synthetic.SyntheticDataset(seed=3, length=1, height=256, width=256, max_disp=64,
+                                      style="out_of_style")[0]
+  return sample["left"][:H, :W], sample["right"][:H, :W]
+
+
+# (weights, their checkpoint argument, the pair, the bound on |ONNX - predict| in px). The
+# shipped weights are the issue's case (0.01 px); random weights amplify less, so the bound
+# there is tighter.
+CASES = {
+    "random": (lambda: (inference.random_variables(0), {"max_disp": 192, "aggregation": "srh"}),
+               _random_pair, 1e-3),
+    "shipped": (pretrained.load, _out_of_style_pair, 1e-2),
+}
+
+
 @needs_onnx
-def test_onnx_matches_predict(tmp_path, capsys):
+@pytest.mark.parametrize("weights", sorted(CASES))
+def test_onnx_matches_predict(tmp_path, capsys, weights):
   import onnx  # pylint: disable=import-outside-toplevel
   import onnxruntime  # pylint: disable=import-outside-toplevel
-  variables = inference.random_variables(0)
-  checkpoints.save_variables(tmp_path / "ckpt", variables, {"max_disp": 192, "aggregation": "srh"})
+  if weights == "shipped" and not pretrained.WEIGHTS.exists():
+    pytest.skip("no shipped weights in this checkout")
+  load, pair, bound = CASES[weights]
+  variables, model_config = load()
+  checkpoints.save_variables(tmp_path / "ckpt", variables, model_config)
   out = tmp_path / "srhnet.onnx"
   export.main([str(out), "--format", "onnx", "--checkpoint", str(tmp_path / "ckpt"),
                "--height", str(H), "--width", str(W), "--max_disp", str(MAX_DISP)])
@@ -63,13 +92,12 @@ def test_onnx_matches_predict(tmp_path, capsys):
   assert [(o.name, o.shape, o.type) for o in session.get_outputs()] == [
       ("disparity", [H, W], "tensor(float)")]
 
-  rng = np.random.default_rng(0)
-  left = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-  right = np.roll(left, -4, axis=1)
+  left, right = pair()
   disparity, = session.run(None, {"left": left, "right": right})
-  expected = inference.predict(variables, left, right, max_disp=MAX_DISP, regression="streaming")
-  # The issue asks for 0.01 px; the two standardisations differ by float32 rounding only.
-  np.testing.assert_allclose(disparity, expected, atol=1e-3)
+  expected = inference.predict(variables, left, right, max_disp=MAX_DISP, regression="streaming",
+                               **checkpoints.model_options(model_config))
+  # The two standardisations differ by float32 rounding only.
+  np.testing.assert_allclose(disparity, expected, atol=bound)
   # The comparison tells pairs apart: the swapped pair's disparity is another.
   swapped, = session.run(None, {"left": right, "right": left})
   assert np.abs(swapped - expected).max() > 0.01

@@ -54,7 +54,8 @@ def save(path, variables, model_config, provenance):
 def _read(path):
   path = pathlib.Path(path)
   if not path.is_file():
-    shipped = " (this version of srh-jax ships no weights yet: pass a checkpoint)"
+    shipped = (" (the shipped weights are missing from this installation: reinstall, or pass a "
+               "checkpoint)")
     raise FileNotFoundError(f"weights file {path} does not exist"
                             f"{shipped if path == WEIGHTS else ''}")
   try:

@@ -57,9 +57,9 @@ def _out_of_style_pair():
   return sample["left"][:H, :W], sample["right"][:H, :W]
 
 
-# (weights, their checkpoint argument, the pair, the bound on |ONNX - predict| in px). The
-# shipped weights are the case (0.01 px); random weights amplify less, so the bound
-# there is tighter.
+# weights -> (loader of (variables, model_config), the pair, the bound on |ONNX - predict|
+# in px). The shipped weights are the case (0.01 px); random weights amplify less, so
+# the bound there is tighter.
 CASES = {
     "random": (lambda: (inference.random_variables(0), {"max_disp": 192, "aggregation": "srh"}),
                _random_pair, 1e-3),

@@ -25,7 +25,6 @@ from srh_jax import host_memory
 from srh_jax import train_step
 from srh_jax.models import aggregation
 from srh_jax.models import cost
-from srh_jax.models import srhnet
 from srh_jax.ops import conv
 
 # Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.

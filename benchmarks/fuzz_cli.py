@@ -216,16 +216,7 @@ def _tiny_config(changes):
   config.max_disp = 16
   config.num_train_steps = 2
   config.progress_bar = False
-  for key, value in changes.items():
-    *parents, name = key.split(".")
-    node = config
-    for parent in parents:
-      node = node[parent]
-    if name in node:
-      node[name] = value
-    else:
-      with node.unlocked():
-        node[name] = value
+  config.update_from_flattened_dict(changes)  # unknown leaf names are added, as a typo would be
   return config
 
 

@@ -115,7 +115,8 @@ def vertical_misalignment(left, right, min_matches=20):
     min_matches: fewer cross-checked matches than this give no estimate.
 
   Returns:
-    float median |y_left - y_right| over the matches, or None when there are too few.
+    float median |y_left - y_right| over the matches that pass the ratio test and agree on one
+    fundamental matrix, or None when fewer than min_matches do.
   """
   # ORB finds no keypoint within its 31 px edge threshold, so a side under 63 px has none, and
   # below a few pixels its 8-level pyramid fails outright (cv2.error in resize).
@@ -127,11 +128,21 @@ def vertical_misalignment(left, right, min_matches=20):
   (keys_l, desc_l), (keys_r, desc_r) = found
   if desc_l is None or desc_r is None:
     return None
-  matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(desc_l, desc_r)
+  # Repetitive and noise textures match wrongly, and their offsets lift the median above a
+  # pixel on rectified pairs. So: Lowe's ratio test (the nearest descriptor clearly nearer than
+  # the second), then only the matches consistent with one two-view geometry (a fundamental
+  # matrix, by RANSAC within 1 px): wrong matches rarely agree on one.
+  pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_l, desc_r, k=2)
+  matches = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.75 * p[1].distance]
   if len(matches) < min_matches:
     return None
-  dy = [abs(keys_l[m.queryIdx].pt[1] - keys_r[m.trainIdx].pt[1]) for m in matches]
-  return float(np.median(dy))
+  points_l = np.float32([keys_l[m.queryIdx].pt for m in matches])
+  points_r = np.float32([keys_r[m.trainIdx].pt for m in matches])
+  _, inliers = cv2.findFundamentalMat(points_l, points_r, cv2.FM_RANSAC, 1.0, 0.999)
+  if inliers is None or inliers.sum() < min_matches:
+    return None
+  inliers = inliers.ravel().astype(bool)
+  return float(np.median(np.abs(points_l[inliers, 1] - points_r[inliers, 1])))
 
 
 def warn_if_unrectified(left, right, name, threshold=1.0):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from srh_jax import geometry
+from srh_jax.data import synthetic
 
 H, W = 200, 250
 
@@ -76,6 +77,24 @@ def test_vertical_misalignment():
   assert geometry.vertical_misalignment(left, right) == pytest.approx(4.0, abs=0.25)
   flat = np.full((H, W, 3), 128, np.uint8)
   assert geometry.vertical_misalignment(flat, flat) is None  # no features: no estimate
+
+
+@pytest.mark.parametrize("style, seed, index, estimated", [
+    ("out_of_style", 3, 1, True), ("train", 1, 1, True), ("train", 1, 7, False)])
+def test_vertical_misalignment_of_procedural_pairs(style, seed, index, estimated):
+  """Pairs rectified by construction, whose repetitive and noise textures once matched wrongly
+  (cross-checked ORB matches alone: median offsets 1.44 px on the first two): 0 px, or no
+  estimate where no two-view geometry has enough matches (the third, a noisy checkerboard).
+  The same right view moved down by 3 rows is found 3 px off."""
+  pair = synthetic.generate(seed, index, 288, 352, 64, style=style)
+  left, right = pair["left"], pair["right"]
+  offset = geometry.vertical_misalignment(left, right)
+  moved = geometry.vertical_misalignment(left[3:], np.roll(right, 3, axis=0)[3:])
+  if estimated:
+    assert offset == pytest.approx(0.0, abs=0.5)
+    assert moved == pytest.approx(3.0, abs=0.25)
+  else:
+    assert offset is None and moved is None
 
 
 def test_warn_if_unrectified():

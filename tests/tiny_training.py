@@ -35,12 +35,7 @@ def config(changes=None):
     the ConfigDict.
   """
   config_dict = synthetic.get_config()
-  for key, value in {**FIELDS, **(changes or {})}.items():
-    *parents, name = key.split(".")
-    node = config_dict
-    for parent in parents:
-      node = node[parent]
-    node[name] = value
+  config_dict.update_from_flattened_dict({**FIELDS, **(changes or {})})
   return config_dict
 
 

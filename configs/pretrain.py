@@ -15,9 +15,13 @@ the work tree); stop and restart it as often as needed.
 
 from configs import default
 
-# Optimizer steps of the whole recipe, and the step after which the learning rate drops.
+# Optimizer steps of the whole recipe, and the steps after which the learning rate drops
+# tenfold (1e-3, 1e-4, 1e-5). The first drop was at 6000 when the run started; at step 3638 it
+# moved to 3750, since val_ood bad-2 had been flat at 1e-3 for 750 steps (32.9, 31.6, 32.5 and
+# 31.7 % at steps 2750-3500; docs/benchmarks.md "Pretraining"). A fresh run of this file
+# trains as that run did: the rate was 1e-3 up to either step.
 TRAIN_STEPS = 7000
-LR_DROP_STEP = 6000
+LR_DROP_STEPS = (3750, 6000)
 PAIRS = 100_000  # distinct training pairs (one epoch); more than the run draws
 
 
@@ -45,7 +49,7 @@ def get_config():
   config.extra_eval_splits = ("val",)
   config.num_train_steps = TRAIN_STEPS
   config.learning_rate = 1e-3
-  config.lr_drop_epochs = (LR_DROP_STEP / PAIRS,)
+  config.lr_drop_epochs = tuple(step / PAIRS for step in LR_DROP_STEPS)
   config.lr_drop_factor = 0.1
   config.log_every_steps = 20
   config.eval_every_steps = 250

@@ -112,7 +112,8 @@ def vertical_misalignment(left, right, min_matches=20):
 
   Args:
     left, right: uint8 (H, W, 3) RGB images.
-    min_matches: fewer cross-checked matches than this give no estimate.
+    min_matches: fewer matches than this (after the ratio test, and again after RANSAC) give
+      no estimate.
 
   Returns:
     float median |y_left - y_right| over the matches that pass the ratio test and agree on one

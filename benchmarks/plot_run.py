@@ -1,11 +1,13 @@
 """A training run's curves as an image: training EPE and each evaluated split's EPE and bad-2.
 
   PYTHONPATH=. python benchmarks/plot_run.py --workdir=RUN_WORKDIR --out=docs/pretrain_curves.png \
-      [--baseline=val_ood:benchmarks/results/sgbm_pretrain_val_ood.json ...]
+      [--baseline=val_ood:benchmarks/results/sgbm_pretrain_val_ood.json ...] [--step_offset=N]
 
 Reads the run's metrics.jsonl (training, logged every log_every_steps) and eval_metrics.jsonl
 (one record per evaluation and split); a baseline's metrics.json (e.g. `evaluate.py
 --baseline=sgbm` on the same pairs) is drawn as a dashed line of its split's colour.
+--step_offset is added to every step: for a run initialised (config.init_checkpoint) from the
+weights of another run's step N, its curves on that run's step axis.
 """
 
 import argparse
@@ -30,7 +32,10 @@ def main(argv=None):
   parser.add_argument("--workdir", required=True)
   parser.add_argument("--out", required=True, help="PNG to write")
   parser.add_argument("--baseline", action="append", default=[], metavar="SPLIT:METRICS_JSON")
+  parser.add_argument("--step_offset", type=int, default=0,
+                      help="added to every step (the step of the weights the run started from)")
   args = parser.parse_args(argv)
+  step = lambda record: record["step"] + args.step_offset
 
   train = _records(os.path.join(args.workdir, "metrics.jsonl"))
   evals = collections.defaultdict(list)
@@ -40,11 +45,11 @@ def main(argv=None):
     raise SystemExit(f"{args.workdir}/metrics.jsonl has no records")
 
   fig, (ax_epe, ax_bad) = plt.subplots(1, 2, figsize=(12, 4.2))
-  ax_epe.plot([r["step"] for r in train], [r["epe"] for r in train], color="0.6", lw=0.8,
+  ax_epe.plot([step(r) for r in train], [r["epe"] for r in train], color="0.6", lw=0.8,
               label="training batch (crop, per-image BN)")
   colors = {}
   for split, records in sorted(evals.items()):
-    steps = [r["step"] for r in records]
+    steps = [step(r) for r in records]
     line, = ax_epe.plot(steps, [r["epe"] for r in records], "o-", ms=3, label=split)
     colors[split] = line.get_color()
     ax_bad.plot(steps, [r["bad2"] for r in records], "o-", ms=3, color=colors[split], label=split)
@@ -61,7 +66,7 @@ def main(argv=None):
   for ax in (ax_epe, ax_bad):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-  fig.suptitle(f"{os.path.basename(os.path.normpath(args.workdir))}: up to step {train[-1]['step']}")
+  fig.suptitle(f"{os.path.basename(os.path.normpath(args.workdir))}: up to step {step(train[-1])}")
   fig.tight_layout()
   fig.savefig(args.out, dpi=110)
   print(f"wrote {args.out}")

@@ -16,10 +16,12 @@ split's first --num_images pairs of configs/pretrain.py's data. Prints a table a
 import argparse
 import contextlib
 import datetime
+import os
 
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import common
 from configs import pretrain
 from srh_jax import checkpoints
 from srh_jax import inference
@@ -57,7 +59,8 @@ def main(argv=None):
                       help="weights file, training workdir or step folder (default: shipped)")
   parser.add_argument("--split", default="val_ood")
   parser.add_argument("--num_images", type=int, default=16)
-  parser.add_argument("--radii", default="1,2,4,8", help="comma-separated window radii (px)")
+  parser.add_argument("--radii", type=common.csv(int), default="1,2,4,8",
+                      help="comma-separated window radii (px)")
   parser.add_argument("--out", default="benchmarks/results/local_soft_argmin.md")
   args = parser.parse_args(argv)
   config = pretrain.get_config()
@@ -69,7 +72,7 @@ def main(argv=None):
   valid = np.stack([s["valid"] for s in samples])
 
   rows = []
-  for radius in [None] + [int(r) for r in args.radii.split(",")]:
+  for radius in [None] + args.radii:
     with regression_volume(regression.volume if radius is None else windowed(radius)):
       pred = np.stack([inference.predict(variables, s["left"], s["right"],
                                          max_disp=config.max_disp, **options) for s in samples])
@@ -79,7 +82,7 @@ def main(argv=None):
                 f"{m['bad3']:.1f} |")
     print(rows[-1], flush=True)
   table = "\n".join([
-      f"### {args.split}, first {args.num_images} pairs, {args.checkpoint} "
+      f"### {args.split}, first {args.num_images} pairs, {os.path.relpath(args.checkpoint)} "
       f"({datetime.date.today().isoformat()})", "",
       "| soft-argmin | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) |",
       "|---|---:|---:|---:|---:|", *rows, ""])

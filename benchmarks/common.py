@@ -70,28 +70,29 @@ def eval_fn(model):
   return lambda variables, left, right: model.apply(variables, left, right)
 
 
-def train_fn(model):
+def train_fn(model, distribution_weight=0.0):
   """(variables, left, right, gt) -> ((loss, aux), grads w.r.t. params) of
-  `train_step.compute_loss`, every pixel's ground truth valid (the loss still covers only
-  0 < gt < max_disp)."""
+  `train_step.compute_loss` (with the distribution loss at this weight), every pixel's ground
+  truth valid (the loss still covers only 0 < gt < max_disp)."""
   weights = LOSS_WEIGHTS[model.aggregation]
 
   def loss_fn(params, batch_stats, left, right, gt):
     batch = {"left": left, "right": right, "disparity": gt, "valid": jnp.ones(gt.shape, bool)}
     return train_step.compute_loss(params, batch_stats, batch, model=model,
-                                  max_disp=model.max_disp, loss_weights=weights)
+                                  max_disp=model.max_disp, loss_weights=weights,
+                                  distribution_weight=distribution_weight)
 
   grad = jax.value_and_grad(loss_fn, has_aux=True)
   return lambda variables, left, right, gt: grad(variables["params"], variables["batch_stats"],
                                                  left, right, gt)
 
 
-def pass_args(model, mode, batch, height, width, variables):
+def pass_args(model, mode, batch, height, width, variables, distribution_weight=0.0):
   left, right = image_pair(batch, height, width)
   if mode == "eval":
     return eval_fn(model), (variables, left, right)
   if mode == "train":
-    return train_fn(model), (variables, left, right,
+    return train_fn(model, distribution_weight), (variables, left, right,
                              ground_truth(batch, height, width, model.max_disp))
   raise ValueError(f"mode must be 'eval' or 'train', got {mode!r}")
 

@@ -34,7 +34,7 @@ from srh_jax.models import regression
 def windowed(radius):
   """`regression.volume` with the soft-argmin restricted to |k - argmax_k p_k| <= radius."""
   def volume(costs, max_disp, height, width):
-    prob = jnp.exp(regression._log_prob(costs, max_disp, height, width))  # pylint: disable=protected-access
+    prob = jnp.exp(regression.log_prob(costs, max_disp, height, width))
     k = jnp.arange(max_disp + 1, dtype=costs.dtype)[None, :, None, None]
     window = (jnp.abs(k - jnp.argmax(prob, 1)[:, None]) <= radius).astype(prob.dtype)
     return jnp.sum(prob * window * k, 1) / jnp.sum(prob * window, 1)
@@ -45,12 +45,12 @@ def windowed(radius):
 def regression_volume(fn):
   original = regression.volume
   regression.volume = fn
-  inference._jitted_apply.cache_clear()  # pylint: disable=protected-access
+  inference._jitted_apply.cache_clear()
   try:
     yield
   finally:
     regression.volume = original
-    inference._jitted_apply.cache_clear()  # pylint: disable=protected-access
+    inference._jitted_apply.cache_clear()
 
 
 def main(argv=None):
@@ -64,6 +64,7 @@ def main(argv=None):
   parser.add_argument("--out", default="benchmarks/results/local_soft_argmin.md")
   args = parser.parse_args(argv)
   config = pretrain.get_config()
+  config.data.synthetic_val_length = args.num_images  # pair i is the same at any length
   dataset = datasets.build(config.data, args.split)
   samples = [dataset[i] for i in range(args.num_images)]
   variables, model_config = checkpoints.load_variables(args.checkpoint)

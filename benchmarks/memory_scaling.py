@@ -15,6 +15,9 @@ which is rendered as a Markdown table and two plots (memory against image size a
   PYTHONPATH=. python benchmarks/memory_scaling.py --aggregations srh,cnn3d \
       --modes eval --sizes 256x512,384x1248 --max_disps 96,192
   PYTHONPATH=. python benchmarks/memory_scaling.py --report_only
+
+--distribution_loss W measures training steps with the distribution loss at weight W
+(config.distribution_loss_weight; "+ KL" in the table), which holds the full-resolution volume.
 """
 
 import argparse
@@ -28,7 +31,7 @@ import time
 
 SIZES = "256x512,384x1248,544x960,1024x2048"
 KEY_FIELDS = ("aggregation", "mode", "regression", "remat", "remat_features", "conv_backend",
-              "max_disp", "size", "dtype", "batch", "xla_flags")
+              "max_disp", "size", "dtype", "batch", "xla_flags", "distribution_loss")
 
 
 def worker(config, limit_gib, run_pass):
@@ -44,7 +47,8 @@ def worker(config, limit_gib, run_pass):
                         conv_backend=config["conv_backend"])
   height, width = common.parse_size(config["size"])
   variables = common.init_variables(model)
-  fn, args = common.pass_args(model, config["mode"], config["batch"], height, width, variables)
+  fn, args = common.pass_args(model, config["mode"], config["batch"], height, width, variables,
+                              config.get("distribution_loss", 0.0))
   start = time.perf_counter()
   compiled = common.compile_pass(fn, args, config["mode"])
   report = {"xla": common.memory_analysis(compiled),
@@ -134,9 +138,14 @@ def _remat(record):
   return record["remat"] + (" + features" if record["remat_features"] else "")
 
 
+def _regression(record):
+  """The regression, and "+ KL" where the training loss has the distribution term."""
+  return record["regression"] + (" + KL" if record.get("distribution_loss") else "")
+
+
 def _variant(record):
-  """The regression, and the convolutions where they are oneDNN's."""
-  return record["regression"] + (" / onednn" if record["conv_backend"] == "onednn" else "")
+  """`_regression`, and the convolutions where they are oneDNN's."""
+  return _regression(record) + (" / onednn" if record["conv_backend"] == "onednn" else "")
 
 
 def _gib(value):
@@ -153,7 +162,7 @@ def markdown(records):
   for r in sorted(records, key=order):
     xla = r.get("xla", {})
     lines.append(
-        f"| {r['aggregation']} | {r['mode']} | {r['regression']} | "
+        f"| {r['aggregation']} | {r['mode']} | {_regression(r)} | "
         f"{_remat(r) if r['mode'] == 'train' else '-'} | {r['conv_backend']} | "
         f"{r['max_disp']} | {r['size']} | "
         f"{_gib(xla.get('temp'))} | {_gib(xla.get('arguments'))} | {_gib(xla.get('outputs'))} | "
@@ -222,9 +231,12 @@ def _disp_panels(eval_size, train_size):
         "stacked ConvGRU, streaming": {"aggregation": "stacked_gru", "regression": "streaming"},
         "3D CNN (PSMNet), streaming": {"aggregation": "cnn3d", "regression": "streaming"}}),
       (f"srh training step at {train_size}, per remat mode", "train", train_size,
-       {f"remat {remat}, {reg}": {"aggregation": "srh", "regression": reg, "remat": remat,
-                                  "remat_features": False}
-        for remat in ("step", "nested") for reg in ("volume", "streaming")}))
+       {**{f"remat {remat}, {reg}": {"aggregation": "srh", "regression": reg, "remat": remat,
+                                     "remat_features": False, "distribution_loss": None}
+           for remat in ("step", "nested") for reg in ("volume", "streaming")},
+        "remat step, streaming + KL loss": {"aggregation": "srh", "regression": "streaming",
+                                            "remat": "step", "remat_features": False,
+                                            "distribution_loss": 1.0}}))
 
 
 def _plot_max_disp(plt, records, path, eval_size, train_size):
@@ -274,6 +286,8 @@ def main():
                       help="where the 2-D convolutions run (srh_jax.ops.conv.conv_backend)")
   parser.add_argument("--dtype", default="float32", choices=srhnet.DTYPES)
   parser.add_argument("--batch", type=int, default=1)
+  parser.add_argument("--distribution_loss", type=float, default=0.0,
+                      help="training: the distribution loss's weight (0: none)")
   parser.add_argument("--xla_flags", default=os.environ.get("XLA_FLAGS", ""))
   parser.add_argument("--rss", action=argparse.BooleanOptionalAction, default=True,
                       help="run one pass per configuration and measure its peak RSS")
@@ -308,6 +322,8 @@ def main():
                         "conv_backend": args.conv_backend,
                         "max_disp": max_disp, "size": size, "dtype": args.dtype,
                         "batch": args.batch, "xla_flags": args.xla_flags}
+              if mode == "train" and args.distribution_loss:
+                config["distribution_loss"] = args.distribution_loss
               record = measure(config, args)
               record["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
               print(markdown([record]).splitlines()[-1], flush=True)

@@ -56,6 +56,12 @@ def get_config():
   config.grad_clip_norm = 0.0  # > 0 clips the global gradient norm
   # One weight per head: (d1, d2) for "srh"; (d,) for "stacked_gru"; (d1, d2, d3) for "cnn3d".
   config.loss_weights = (0.4, 1.2)
+  # A loss on each head's distribution over disparities beside the smooth L1: this weight times
+  # KL(q || p), q a Laplacian of scale distribution_loss_scale px around the ground truth
+  # (srh_jax/losses.py). 0 trains with the release's loss only. It holds the full-resolution
+  # (B, D + 1, H, W) distribution, so training memory grows with D whatever model.regression is.
+  config.distribution_loss_weight = 0.0
+  config.distribution_loss_scale = 1.0
 
   # Initialisation for fine-tuning: a checkpoint directory whose params and batch_stats are
   # loaded (the optimizer starts afresh); "" trains from scratch.

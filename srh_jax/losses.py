@@ -1,8 +1,15 @@
-"""Training loss of SRH-Net: weighted smooth L1 over the pixels with usable ground truth.
+"""Training losses of SRH-Net over the pixels with usable ground truth: the release's weighted
+smooth L1 on the regressed disparities, and an optional loss on each pixel's distribution over
+disparities (the KL divergence from a Laplacian centred on the ground truth, as AcfNet's
+unimodal cost-volume supervision; it penalises mass on wrong modes that the soft-argmin's
+average can hide).
 
   total, partials = losses.disparity_loss((d1, d2), gt, valid, max_disp=192, weights=(0.4, 1.2))
+  total, partials = losses.distribution_loss((lp1, lp2), gt, valid, max_disp=192,
+                                             weights=(0.4, 1.2), scale=1.0)
 """
 
+import jax
 import jax.numpy as jnp
 
 
@@ -67,6 +74,46 @@ def disparity_loss(predictions, gt, valid, *, max_disp, weights, beta=1.0):
                      f"{len(predictions)} heads; give one weight per head")
   mask = loss_mask(gt, valid, max_disp)
   partials = tuple(masked_mean(smooth_l1(p - gt, beta), mask) for p in predictions)
+  total = sum(w * l for w, l in zip(weights, partials))
+  return total, partials
+
+
+def unimodal_target(gt, max_disp, scale):
+  """Log of the Laplacian target over disparities k = 0 .. D: q_k proportional to
+  exp(-|k - gt| / scale), normalised over k.
+
+  Args:
+    gt: (B, H, W) ground-truth disparity (finite).
+    max_disp: the disparity range D.
+    scale: the Laplacian's scale b in pixels of disparity.
+
+  Returns:
+    (B, D + 1, H, W) float32 log q.
+  """
+  k = jnp.arange(max_disp + 1, dtype=jnp.float32)[None, :, None, None]
+  return jax.nn.log_softmax(-jnp.abs(k - jnp.asarray(gt, jnp.float32)[:, None]) / scale, axis=1)
+
+
+def distribution_loss(log_probs, gt, valid, *, max_disp, weights, scale=1.0):
+  """Weighted sum over heads of the masked-mean KL(q || p), q the `unimodal_target` and p a
+  head's distribution over disparities (0 where p equals q).
+
+  Args:
+    log_probs: tuple of (B, D + 1, H, W) log-distributions, one per head
+      (`SRHNet(..., train=True, log_prob=True)`).
+    gt: (B, H, W) ground-truth disparity.
+    valid: (B, H, W) bool.
+    max_disp: the model's disparity range D.
+    weights: one weight per head.
+    scale: the target's scale in pixels.
+
+  Returns:
+    (total loss, tuple of the per-head unweighted losses), float32 scalars.
+  """
+  mask = loss_mask(gt, valid, max_disp)
+  log_q = unimodal_target(jnp.where(mask, gt, 0), max_disp, scale)
+  q = jnp.exp(log_q)
+  partials = tuple(masked_mean(jnp.sum(q * (log_q - lp), 1), mask) for lp in log_probs)
   total = sum(w * l for w, l in zip(weights, partials))
   return total, partials
 

@@ -60,6 +60,12 @@ def check_config(config):
   if len(config.crop_size) != 2 or any(s % 16 or s < 256 for s in config.crop_size):
     raise ValueError(f"config.crop_size = {tuple(config.crop_size)} must be (height, width), "
                      "each a multiple of 16 and at least 256 (the model's smallest input)")
+  if not config.distribution_loss_weight >= 0:
+    raise ValueError("config.distribution_loss_weight must be 0 (the release's loss only) or "
+                     f"positive, got {config.distribution_loss_weight}")
+  if not config.distribution_loss_scale > 0:
+    raise ValueError("config.distribution_loss_scale (the target's scale in pixels) must be "
+                     f"positive, got {config.distribution_loss_scale}")
   if config.batch_size <= 0:
     raise ValueError(f"config.batch_size must be positive, got {config.batch_size}")
   if config.num_train_steps <= 0 and config.num_epochs <= 0:

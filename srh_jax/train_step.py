@@ -75,8 +75,13 @@ def create_train_state(rng, *, model, tx, image_size):
                     batch_stats=variables["batch_stats"], opt_state=tx.init(variables["params"]))
 
 
-def compute_loss(params, batch_stats, batch, *, model, max_disp, loss_weights):
+def compute_loss(params, batch_stats, batch, *, model, max_disp, loss_weights,
+                 distribution_weight=0.0, distribution_scale=1.0):
   """The training loss of a batch, with the BatchNorm statistics of that batch.
+
+  The release's smooth L1 on each head's disparity (`losses.disparity_loss`), plus, where
+  distribution_weight > 0, that weight times the loss on each head's distribution over
+  disparities (`losses.distribution_loss`, the same head weights).
 
   Args:
     params, batch_stats: the model variables.
@@ -85,18 +90,32 @@ def compute_loss(params, batch_stats, batch, *, model, max_disp, loss_weights):
     model: the SRHNet (training max_disp).
     max_disp: the loss covers valid pixels with 0 < gt < max_disp.
     loss_weights: one weight per head.
+    distribution_weight: weight of the distribution loss (0: the release's loss only).
+    distribution_scale: the distribution loss's target scale in pixels.
 
   Returns:
-    (loss, (per-head unweighted losses, (B, h, w) disparity of the last head, new batch_stats)).
+    (loss, (per-head unweighted losses {"loss_d1", ...; "kl_d1", ... with the distribution
+    loss}, (B, h, w) disparity of the last head, new batch_stats)).
   """
-  outs, updates = model.apply({"params": params, "batch_stats": batch_stats}, batch["left"],
-                              batch["right"], train=True, mutable=["batch_stats"])
-  total, partials = losses.disparity_loss(outs, batch["disparity"], batch["valid"],
+  variables = {"params": params, "batch_stats": batch_stats}
+  with_kl = distribution_weight > 0
+  outs, updates = model.apply(variables, batch["left"], batch["right"], train=True,
+                              log_prob=with_kl, mutable=["batch_stats"])
+  disparities, log_probs = outs if with_kl else (outs, ())
+  total, partials = losses.disparity_loss(disparities, batch["disparity"], batch["valid"],
                                           max_disp=max_disp, weights=loss_weights)
-  return total, (partials, outs[-1], updates["batch_stats"])
+  named = {f"loss_d{i + 1}": partial for i, partial in enumerate(partials)}
+  if with_kl:
+    kl_total, kl_partials = losses.distribution_loss(
+        log_probs, batch["disparity"], batch["valid"], max_disp=max_disp, weights=loss_weights,
+        scale=distribution_scale)
+    total = total + distribution_weight * kl_total
+    named.update({f"kl_d{i + 1}": partial for i, partial in enumerate(kl_partials)})
+  return total, (named, disparities[-1], updates["batch_stats"])
 
 
-def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights):
+def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights,
+               distribution_weight=0.0, distribution_scale=1.0):
   """One optimizer step on a batch (pure; jit it with the model and optimizer bound).
 
   Args:
@@ -107,13 +126,17 @@ def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights):
     schedule: the learning-rate schedule (for the metrics).
     max_disp: the loss covers valid pixels with 0 < gt < max_disp.
     loss_weights: one weight per head.
+    distribution_weight, distribution_scale: as for `compute_loss`.
 
   Returns:
-    (new state, metrics): float32 scalars "loss", "loss_d1", ... (one unweighted loss per head),
-    "epe" (last head, over the loss mask), "grad_norm" and "learning_rate" (of this step).
+    (new state, metrics): float32 scalars "loss", "loss_d1", ... (one unweighted loss per head;
+    "kl_d1", ... too with the distribution loss), "epe" (last head, over the loss mask),
+    "grad_norm" and "learning_rate" (of this step).
   """
   loss_fn = functools.partial(compute_loss, batch_stats=state.batch_stats, batch=batch,
-                              model=model, max_disp=max_disp, loss_weights=loss_weights)
+                              model=model, max_disp=max_disp, loss_weights=loss_weights,
+                              distribution_weight=distribution_weight,
+                              distribution_scale=distribution_scale)
   (loss, (partials, disparity, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
       state.params)
   updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -121,9 +144,8 @@ def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights):
   metrics = {"loss": loss,
              "epe": losses.end_point_error(disparity, batch["disparity"], batch["valid"], max_disp),
              "grad_norm": optax.tree.norm(grads),
-             "learning_rate": jnp.asarray(schedule(state.step), jnp.float32)}
-  for i, partial in enumerate(partials):
-    metrics[f"loss_d{i + 1}"] = partial
+             "learning_rate": jnp.asarray(schedule(state.step), jnp.float32),
+             **partials}
   new_state = TrainState(step=state.step + 1, params=params, batch_stats=batch_stats,
                          opt_state=opt_state)
   return new_state, metrics
@@ -156,7 +178,9 @@ def _build_programs(config_json, steps_per_epoch, mesh):
   init = jax.jit(functools.partial(create_train_state, model=model, tx=tx,
                                    image_size=tuple(config.crop_size)), out_shardings=replicated)
   step_fn = functools.partial(train_step, model=model, tx=tx, schedule=schedule,
-                              max_disp=config.max_disp, loss_weights=tuple(config.loss_weights))
+                              max_disp=config.max_disp, loss_weights=tuple(config.loss_weights),
+                              distribution_weight=config.distribution_loss_weight,
+                              distribution_scale=config.distribution_loss_scale)
   platform = mesh.devices.flat[0].platform
   options = host_memory.scheduler_options(platform) if config.cpu_memory_scheduler else None
   step_fn = jax.jit(step_fn, in_shardings=(replicated, sharding.batch_sharding(mesh)),

@@ -21,7 +21,7 @@ def test_a_window_covering_the_range_is_the_release_soft_argmin():
 
 def test_a_zero_window_is_the_most_probable_disparity():
   costs = _costs(1)
-  prob = np.exp(np.asarray(regression._log_prob(costs, MAX_DISP, H, W)))  # pylint: disable=protected-access
+  prob = np.exp(np.asarray(regression.log_prob(costs, MAX_DISP, H, W)))
   np.testing.assert_allclose(local_soft_argmin.windowed(0)(costs, MAX_DISP, H, W),
                              prob.argmax(1), atol=1e-5)
 

@@ -48,3 +48,38 @@ def test_end_point_error_is_the_mean_absolute_error_over_the_mask():
   valid = np.array([[[True, True, False]]])
   pred = np.array([[[1.5, 4.0, 100.0]]])
   np.testing.assert_allclose(losses.end_point_error(pred, gt, valid, 192), 1.25, rtol=1e-6)
+
+
+def test_unimodal_target_is_the_normalised_laplacian():
+  gt = np.array([[[1.0, 0.5]]])  # (1, 1, 2)
+  log_q = np.asarray(losses.unimodal_target(gt, 2, 1.0))  # (1, 3, 1, 2)
+  # gt 1: weights e^-1, 1, e^-1; gt 0.5: e^-0.5, e^-0.5, e^-1.5.
+  for col, w in ((0, [np.exp(-1), 1, np.exp(-1)]),
+                 (1, [np.exp(-0.5), np.exp(-0.5), np.exp(-1.5)])):
+    np.testing.assert_allclose(np.exp(log_q[0, :, 0, col]), np.array(w) / np.sum(w), rtol=1e-6)
+
+
+def test_distribution_loss_is_the_kl_divergence_from_the_target():
+  gt = np.array([[[1.0, 0.5, 0.0]]])  # pixel 2 (gt 0) is masked
+  valid = np.ones_like(gt, bool)
+  uniform = np.full((1, 3, 1, 3), np.log(1 / 3))
+  w = np.array([np.exp(-1), 1, np.exp(-1)])
+  q = w / w.sum()
+  kl_0 = np.sum(q * np.log(q * 3))  # KL(q || uniform) at gt 1
+  w = np.array([np.exp(-0.5), np.exp(-0.5), np.exp(-1.5)])
+  q = w / w.sum()
+  kl_1 = np.sum(q * np.log(q * 3))
+  target = np.asarray(losses.unimodal_target(gt, 2, 1.0))
+  total, (l1, l2) = losses.distribution_loss((uniform, target), gt, valid, max_disp=2,
+                                             weights=(0.5, 2.0))
+  np.testing.assert_allclose(l1, (kl_0 + kl_1) / 2, rtol=1e-5)
+  np.testing.assert_allclose(l2, 0.0, atol=1e-6)  # the target itself
+  np.testing.assert_allclose(total, 0.5 * (kl_0 + kl_1) / 2, rtol=1e-5)
+
+
+def test_distribution_loss_ignores_invalid_ground_truth_values():
+  gt = np.array([[[2.0, np.nan]]])
+  valid = np.array([[[True, False]]])
+  log_p = np.full((1, 5, 1, 2), np.log(1 / 5))
+  total, _ = losses.distribution_loss((log_p,), gt, valid, max_disp=4, weights=(1.0,))
+  assert np.isfinite(float(total)) and float(total) > 0

@@ -183,6 +183,23 @@ def test_eval_and_train_outputs(srh_model):
   assert not np.allclose(np.asarray(old), np.asarray(new))
 
 
+@pytest.mark.parametrize("mode", ["volume", "streaming"])
+def test_training_log_distributions_are_what_the_disparities_average(srh_model, mode):
+  _, variables, left, right, _ = srh_model
+  model = srhnet.SRHNet(max_disp=16, regression=mode)
+  (disps, log_probs), _ = jax.jit(lambda v: model.apply(
+      v, left, right, train=True, log_prob=True, mutable=["batch_stats"]))(variables)
+  assert len(log_probs) == len(disps) == 2
+  k = np.arange(17)[None, :, None, None]
+  for d, lp in zip(disps, log_probs):
+    p = np.exp(np.asarray(lp, np.float64))
+    assert lp.shape == (1, 17, SIZE, SIZE)
+    np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(np.sum(p * k, 1), np.asarray(d), atol=1e-3)
+  with pytest.raises(ValueError, match="log_prob=True is for training"):
+    model.apply(variables, left, right, log_prob=True)
+
+
 def test_variables_serve_a_different_max_disp(srh_model):
   _, variables, left, right, disp16 = srh_model
   wide = srhnet.SRHNet(max_disp=32)

@@ -20,6 +20,10 @@ import pytest
 from srh_jax import checkpoints
 from srh_jax import train_lib
 from srh_jax import train_step
+from srh_jax.data import pipeline
+from srh_jax.data import synthetic
+from srh_jax.data import transforms
+from srh_jax.models import srhnet
 import tiny_training
 
 NUM_STEPS = 4
@@ -151,6 +155,8 @@ def test_a_missing_init_checkpoint_is_named_before_any_model_work(tmp_path):
     ("crop_size", (240, 576), "crop_size"),
     ("max_disp", 30, "max_disp"),
     ("eval_aggregate", "median", "eval_aggregate"),
+    ("distribution_loss_weight", -0.5, "config.distribution_loss_weight"),
+    ("distribution_loss_scale", 0.0, "config.distribution_loss_scale"),
 ])
 def test_bad_config_names_the_field(field, value, match):
   config = _tiny_config(num_samples=1)
@@ -207,6 +213,42 @@ def test_learning_rate_drops_at_the_configured_epoch():
   schedule = train_step.create_learning_rate_schedule(config, steps_per_epoch=60)
   np.testing.assert_allclose([schedule(0), schedule(23_999), schedule(24_000)],
                              [2e-3, 2e-3, 2e-4], rtol=1e-6)
+
+
+def test_distribution_loss_adds_its_weighted_kl_to_the_release_loss():
+  model = srhnet.SRHNet(max_disp=16)
+  image = jax.ShapeDtypeStruct((1, 256, 256, 3), np.float32)
+  abstract = jax.eval_shape(model.init, jax.random.key(0), image, image)
+  rng = np.random.default_rng(0)  # any variables do; random ones skip compiling init
+  variables = jax.tree.map(lambda a: 0.1 * rng.standard_normal(a.shape, np.float32), abstract)
+  dataset = synthetic.SyntheticDataset(seed=0, length=1, height=256, width=256, max_disp=16)
+  batch = next(pipeline.make_train_iterator(
+      dataset, batch_size=1, crop_size=(256, 256), seed=0,
+      augment=transforms.default_augment_config(), max_disp=16))
+
+  def loss(weight):
+    return jax.jit(lambda v: train_step.compute_loss(
+        v["params"], v["batch_stats"], batch, model=model, max_disp=16, loss_weights=(0.4, 1.2),
+        distribution_weight=weight, distribution_scale=2.0))(variables)
+
+  release, (release_parts, _, _) = loss(0.0)
+  total, (parts, _, _) = loss(0.5)
+  assert set(release_parts) == {"loss_d1", "loss_d2"}
+  assert set(parts) == {"loss_d1", "loss_d2", "kl_d1", "kl_d2"}
+  # The KL of each head, from its distribution and a Laplacian target computed here.
+  (_, log_probs), _ = jax.jit(lambda v: model.apply(
+      v, batch["left"], batch["right"], train=True, log_prob=True,
+      mutable=["batch_stats"]))(variables)
+  gt, valid = np.asarray(batch["disparity"]), np.asarray(batch["valid"])
+  mask = valid & (gt > 0) & (gt < 16)
+  q = np.exp(-np.abs(np.arange(17)[None, :, None, None] - np.where(mask, gt, 0)[:, None]) / 2.0)
+  q /= q.sum(1, keepdims=True)
+  for name, lp in zip(("kl_d1", "kl_d2"), log_probs):
+    kl = np.sum(q * (np.log(q) - np.asarray(lp, np.float64)), 1)
+    np.testing.assert_allclose(float(parts[name]), kl[mask].mean(), rtol=1e-4)
+  np.testing.assert_allclose(
+      float(total), float(release) + 0.5 * (0.4 * float(parts["kl_d1"]) +
+                                            1.2 * float(parts["kl_d2"])), rtol=1e-5)
 
 
 _TWO_DEVICE_SCRIPT = """

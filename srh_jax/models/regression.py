@@ -65,8 +65,9 @@ def _resize_plane(plane, height, width):
   return _resize_axis(_resize_axis(plane, 2, width), 1, height)
 
 
-def _log_prob(costs, max_disp, height, width):
-  """(B, n, h, w) costs -> (B, D + 1, H, W) log-softmax of the upsampled negative costs."""
+def log_prob(costs, max_disp, height, width):
+  """(B, n, h, w) costs -> (B, D + 1, H, W) log-softmax of the upsampled negative costs: the
+  log of the distribution over disparities 0 .. D that the soft-argmin averages."""
   b = costs.shape[0]
   # jax.image.resize contracts with dense interpolation matrices: on CPU that beats
   # gathering neighbours (`_resize_axis`) for a whole volume (0.74 vs 1.8 CPU s, 256x512).
@@ -76,7 +77,7 @@ def _log_prob(costs, max_disp, height, width):
 
 def volume(costs, max_disp, height, width):
   """(B, n, h, w) costs -> (B, H, W) disparity through the full (B, D + 1, H, W) volume."""
-  prob = jnp.exp(_log_prob(costs, max_disp, height, width))
+  prob = jnp.exp(log_prob(costs, max_disp, height, width))
   return jnp.sum(prob * jnp.arange(max_disp + 1, dtype=costs.dtype)[None, :, None, None], 1)
 
 
@@ -97,7 +98,7 @@ def volume_with_confidence(costs, max_disp, height, width):
   Returns:
     ((B, H, W) disparity, {measure: (B, H, W)}).
   """
-  log_p = _log_prob(costs, max_disp, height, width)
+  log_p = log_prob(costs, max_disp, height, width)
   prob = jnp.exp(log_p)
   k = jnp.arange(max_disp + 1, dtype=costs.dtype)[None, :, None, None]
   disp = jnp.sum(prob * k, 1)

@@ -6,6 +6,8 @@
   disparity, measures = SRHNet().apply(variables, left, right, confidence=True)
   (d1, d2), updates = SRHNet().apply(variables, left, right, train=True,
                                      mutable=["batch_stats"])
+  ((d1, d2), (lp1, lp2)), updates = SRHNet().apply(variables, left, right, train=True,
+                                                   log_prob=True, mutable=["batch_stats"])
 
 Inputs are (B, H, W, 3) per-image standardised images with H and W multiples of 16 and
 at least 256 (see `srh_jax.predict` for arbitrary uint8 images). The recurrent weights
@@ -104,25 +106,31 @@ class SRHNet(nn.Module):
     self.aggregator = {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep,
                        "cnn3d": aggregation.Hourglass3D}[self.aggregation](self._dtype)
 
-  def __call__(self, left, right, train=False, confidence=False):
+  def __call__(self, left, right, train=False, confidence=False, log_prob=False):
     """Args:
       left, right: (B, H, W, 3) standardised images.
       train: training mode (batch statistics, every head's output).
       confidence: evaluation only: also return the last head's per-pixel confidence
         measures (`regression.CONFIDENCE_MEASURES`, from its disparity distribution; with
         "streaming" computed inside the sweep, so memory stays flat in D).
+      log_prob: training only: also return each head's (B, D + 1, H, W) log-distribution
+        over disparities (`regression.log_prob`), for a loss on the distribution. It is the
+        full-resolution volume, O(D * H * W) memory whatever `regression` is.
 
     Returns:
       (B, H, W) float32 disparity from the last head; with train=True a tuple of them,
       one per head: (d1, d2) for "srh", (d,) for "stacked_gru", (d1, d2, d3) for "cnn3d";
-      with confidence=True, (disparity, {measure: (B, H, W) in (0, 1]}).
+      with confidence=True, (disparity, {measure: (B, H, W) in (0, 1]}); with
+      log_prob=True, (disparities, log-distributions), a tuple of each.
     """
     if train and confidence:
       raise ValueError("SRHNet: confidence=True is for evaluation; call it with train=False")
+    if log_prob and not train:
+      raise ValueError("SRHNet: log_prob=True is for training; call it with train=True")
     with conv.conv_backend(self.conv_backend):
-      return self._disparities(left, right, train, confidence)
+      return self._disparities(left, right, train, confidence, log_prob)
 
-  def _disparities(self, left, right, train, confidence):
+  def _disparities(self, left, right, train, confidence, log_prob):
     check_inputs(left.shape, right.shape)
     b, h, w, _ = left.shape
     if train:
@@ -147,4 +155,6 @@ class SRHNet(nn.Module):
     if confidence:
       return regression.regress_with_confidence(costs[-1], self.max_disp, h, w, self.regression)
     disps = tuple(regression.regress(c, self.max_disp, h, w, self.regression) for c in costs)
+    if log_prob:
+      return disps, tuple(regression.log_prob(c, self.max_disp, h, w) for c in costs)
     return disps if train else disps[-1]

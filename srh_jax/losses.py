@@ -55,6 +55,13 @@ def masked_mean(values, mask):
   return jnp.sum(values * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
+def _check_weights(outputs, weights):
+  """Raises ValueError unless there is one loss weight per head's output."""
+  if len(outputs) != len(weights):
+    raise ValueError(f"loss_weights has {len(weights)} entries but the model has "
+                     f"{len(outputs)} heads; give one weight per head")
+
+
 def disparity_loss(predictions, gt, valid, *, max_disp, weights, beta=1.0):
   """Weighted sum over heads of the masked-mean smooth L1 loss.
 
@@ -69,9 +76,7 @@ def disparity_loss(predictions, gt, valid, *, max_disp, weights, beta=1.0):
   Returns:
     (total loss, tuple of the per-head unweighted losses), float32 scalars.
   """
-  if len(predictions) != len(weights):
-    raise ValueError(f"loss_weights has {len(weights)} entries but the model has "
-                     f"{len(predictions)} heads; give one weight per head")
+  _check_weights(predictions, weights)
   mask = loss_mask(gt, valid, max_disp)
   partials = tuple(masked_mean(smooth_l1(p - gt, beta), mask) for p in predictions)
   total = sum(w * l for w, l in zip(weights, partials))
@@ -110,6 +115,7 @@ def distribution_loss(log_probs, gt, valid, *, max_disp, weights, scale=1.0):
   Returns:
     (total loss, tuple of the per-head unweighted losses), float32 scalars.
   """
+  _check_weights(log_probs, weights)
   mask = loss_mask(gt, valid, max_disp)
   log_q = unimodal_target(jnp.where(mask, gt, 0), max_disp, scale)
   q = jnp.exp(log_q)

@@ -41,6 +41,9 @@ def test_wrong_number_of_weights_names_the_config_field():
   gt = np.ones((1, 2, 2))
   with pytest.raises(ValueError, match="loss_weights"):
     losses.disparity_loss((gt,), gt, gt > 0, max_disp=8, weights=(0.4, 1.2))
+  with pytest.raises(ValueError, match="loss_weights"):
+    losses.distribution_loss((np.zeros((1, 9, 2, 2)),), gt, gt > 0, max_disp=8,
+                             weights=(0.4, 1.2))
 
 
 def test_end_point_error_is_the_mean_absolute_error_over_the_mask():

@@ -125,6 +125,8 @@ def predict_cases(root):
       ("calib duplicate key", [*pair, "--depth", "--calib", j("calib", "dup.txt"), *run]),
       ("calib focal 0", [*pair, "--ply", "--calib", j("calib", "zero.txt"), *run]),
       ("--max_disp 15", [*pair, "--pfm", "--random_init", "0", "--max_disp", "15"]),
+      ("--scale 0", [*pair, "--pfm", "--random_init", "0", "--scale", "0"]),
+      ("--scale nan", [*pair, "--pfm", "--random_init", "0", "--scale", "nan"]),
       ("--max_disp -4", [*pair, "--pfm", "--random_init", "0", "--max_disp", "-4"]),
       ("--png with max_disp 256", [*pair, "--png", "--random_init", "0", "--max_disp", "256",
                                    "--out", j("out")]),

@@ -29,6 +29,7 @@ from srh_jax import inference
 from srh_jax import pretrained
 from srh_jax import visualize
 from srh_jax.data import io
+from srh_jax.models import regression
 from srh_jax.models import srhnet
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
@@ -119,9 +120,15 @@ def _parse_args(argv):
                       "pass); --depth and --ply leave out the pixels that fail it")
   parser.add_argument("--lr_threshold", type=float, default=1.0,
                       help="largest disagreement, px, that passes --lr_check (default 1)")
-  parser.add_argument("--regression", default="streaming", choices=("streaming", "volume"),
+  parser.add_argument("--regression", default="streaming", choices=regression.MODES,
                       help="'streaming' (default) keeps memory flat in max_disp; 'volume' is "
-                      "the release's form, same result")
+                      "the release's form, same result; 'window' averages only +-"
+                      f"{regression.WINDOW_RADIUS} px around each pixel's most probable "
+                      "disparity (sharper at edges, memory grows with max_disp)")
+  parser.add_argument("--scale", type=float, default=1.0,
+                      help="resize the pair by this factor before the network and the disparity "
+                      "back (default 1: the release's protocol; 1.5: finer matching at 2.25x the "
+                      "time)")
   args = parser.parse_args(argv)
   if args.color_scale not in ("pair", "folder"):
     try:
@@ -149,6 +156,8 @@ def _parse_args(argv):
     parser.error("--min_confidence filters --depth and --ply: add one of them")
   if not (math.isfinite(args.lr_threshold) and args.lr_threshold >= 0):
     parser.error(f"--lr_threshold must be a finite number >= 0, got {args.lr_threshold}")
+  if not (math.isfinite(args.scale) and args.scale > 0):
+    parser.error(f"--scale must be a finite number above 0, got {args.scale}")
   if args.max_disp is not None:
     try:
       srhnet.check_max_disp(args.max_disp, "--max_disp")
@@ -250,7 +259,7 @@ def main(argv=None):
     geometry.warn_if_unrectified(left, right, name)
     h, w, _ = left.shape
     start = time.perf_counter()
-    options = dict(max_disp=max_disp, regression=args.regression,
+    options = dict(max_disp=max_disp, regression=args.regression, scale=args.scale,
                    **checkpoints.model_options(model_config))
     if args.confidence or args.min_confidence is not None or args.lr_check:
       checks = inference.predict_with_checks(

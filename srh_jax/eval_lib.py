@@ -12,6 +12,7 @@ its top-level numbers are (config.eval_aggregate).
 import csv
 import dataclasses
 import json
+import math
 import os
 
 from absl import logging
@@ -42,6 +43,9 @@ def check_model_config(config):
   srhnet.check_max_disp(config.max_disp, "config.max_disp")
   if config.eval_max_disp > 0:
     srhnet.check_max_disp(config.eval_max_disp, "config.eval_max_disp")
+  if not (math.isfinite(eval_scale(config)) and eval_scale(config) > 0):
+    raise ValueError("config.eval_scale (the test-time resize factor, 1: the release's "
+                     f"protocol) must be a finite number above 0, got {config.eval_scale}")
   unknown = sorted(set(config.model) - set(_MODEL_FIELDS))
   if unknown:
     raise ValueError(f"config.model has unknown fields {unknown}: it holds SRHNet's fields "
@@ -54,6 +58,12 @@ def eval_max_disp(config):
   return config.eval_max_disp if config.eval_max_disp > 0 else config.max_disp
 
 
+def eval_scale(config):
+  """The test-time resize factor (`srh_jax.predict`'s scale): config.eval_scale, 1 in configs
+  saved before it existed."""
+  return config.get("eval_scale", 1.0)
+
+
 def image_indices(num_available, num_images):
   """Which images to evaluate: all if num_images < 0 (or too many), else evenly spaced ones."""
   if num_images < 0 or num_images >= num_available:
@@ -61,15 +71,17 @@ def image_indices(num_available, num_images):
   return sorted(set(np.linspace(0, num_available - 1, num_images).round().astype(int).tolist()))
 
 
-def network_predictor(variables, model_options, max_disp, reliability=False, lr_threshold=1.0):
-  """predict(left, right) -> (H, W) disparity of the network, as `srh_jax.predict` runs it;
-  with reliability, `inference.predict_with_checks`'s dict (disparity, confidence and the
-  left-right check at lr_threshold px)."""
+def network_predictor(variables, model_options, max_disp, reliability=False, lr_threshold=1.0,
+                      scale=1.0):
+  """predict(left, right) -> (H, W) disparity of the network, as `srh_jax.predict` runs it
+  (at the test-time scale `scale`); with reliability, `inference.predict_with_checks`'s dict
+  (disparity, confidence and the left-right check at lr_threshold px)."""
   if reliability:
     return lambda left, right: inference.predict_with_checks(
-        variables, left, right, lr_threshold=lr_threshold, max_disp=max_disp, **model_options)
+        variables, left, right, lr_threshold=lr_threshold, max_disp=max_disp, scale=scale,
+        **model_options)
   return lambda left, right: inference.predict(variables, left, right, max_disp=max_disp,
-                                               **model_options)
+                                               scale=scale, **model_options)
 
 
 def evaluate(predict, dataset, *, max_disp, num_images=-1, on_prediction=None, progress=True):
@@ -209,8 +221,10 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_im
     options = dict(config.model)
     if "batch_norm" in model_config:  # weights trained for per-image statistics keep them
       options["batch_norm"] = model_config["batch_norm"]
-    predict = network_predictor(variables, options, max_disp, reliability, lr_threshold)
-    method = {"checkpoint": os.path.abspath(checkpoint), "checkpoint_step": step}
+    predict = network_predictor(variables, options, max_disp, reliability, lr_threshold,
+                                eval_scale(config))
+    method = {"checkpoint": os.path.abspath(checkpoint), "checkpoint_step": step,
+              "regression": options["regression"], "eval_scale": eval_scale(config)}
   dataset = datasets.build(config.data, config.eval_split)
   os.makedirs(output_dir, exist_ok=True)
   prediction_dir = os.path.join(output_dir, "predictions")
@@ -277,8 +291,9 @@ def evaluate_and_log(config, variables, dataset, split, step, writer, workdir):
     if i < config.num_eval_images_to_log:
       logged[i] = (sample, prediction)
 
-  accumulator = evaluate(network_predictor(variables, dict(config.model), max_disp), dataset,
-                         max_disp=max_disp, num_images=config.num_eval_images,
+  predict = network_predictor(variables, dict(config.model), max_disp,
+                              scale=eval_scale(config))
+  accumulator = evaluate(predict, dataset, max_disp=max_disp, num_images=config.num_eval_images,
                          on_prediction=keep_images, progress=False)
   summary = summarize(accumulator, dataset=config.data.name, split=split, max_disp=max_disp,
                       aggregate=config.eval_aggregate)

@@ -11,7 +11,9 @@ and point clouds are srh_jax/geometry.py.
 """
 
 import functools
+import math
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,12 +53,15 @@ def _jitted_apply(confidence=False, **model_options):
                                                             confidence=confidence))
 
 
-def predict(variables, left, right, *, max_disp=192, confidence=False, **model_options):
+def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0,
+            **model_options):
   """Disparity of the left view for uint8 image pairs of any size.
 
   Each image is standardised per channel (as the release does), zero-padded at the top
   and left (as the release's test code does) to `padded_size`, and the disparity is
-  cropped back.
+  cropped back. With scale != 1 the pair is first resized by that factor (bicubic), the
+  network runs with the range max_disp * scale (rounded up to a multiple of 4), and the
+  disparity is resized back (bilinear) and divided by the factor.
 
   Args:
     variables: the model variables ({"params", "batch_stats"}).
@@ -65,6 +70,9 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, **model_o
     confidence: False; True for the per-pixel confidence `regression.DEFAULT_CONFIDENCE`
       too; a measure of `regression.CONFIDENCE_MEASURES` ("peak", "entropy", "std"); or
       "all" for a dict of every measure.
+    scale: test-time resize factor (1: the release's protocol). Above 1 the cost maps sample
+      the scene more finely, at scale^2 the compute (e.g. 1.5 for the shipped weights:
+      benchmarks/results/test_time.md).
     **model_options: further `SRHNet` fields (aggregation, regression, dtype, ...).
 
   Returns:
@@ -80,7 +88,27 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, **model_o
   right, _ = _as_batch(right, "right")
   if left.shape != right.shape:
     raise ValueError(f"left and right images differ in shape: {left.shape} vs {right.shape}")
+  if not scale > 0:
+    raise ValueError(f"predict: scale must be positive, got {scale}")
   b, h, w, _ = left.shape
+  if scale != 1:
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    factor = size[0] / w
+    resize = lambda images: np.stack([cv2.resize(x, size, interpolation=cv2.INTER_CUBIC)
+                                      for x in images])
+    out = predict(variables, resize(left), resize(right), confidence=confidence,
+                  max_disp=4 * math.ceil(max_disp * factor / 4), **model_options)
+
+    def back(x):  # (B, h', w') -> (B, H, W), or (H, W) for an unbatched pair
+      x = np.stack([cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) for m in x])
+      return x if batched else x[0]
+
+    if not measure:
+      return back(out) / factor
+    disparity, measures = out
+    measures = ({k: back(m) for k, m in measures.items()} if measure == "all"
+                else back(measures))
+    return back(disparity) / factor, measures
   ph, pw = padded_size(h, w)
   pad = ((0, 0), (ph - h, 0), (pw - w, 0), (0, 0))
   left = np.pad(transforms.standardize(left), pad)

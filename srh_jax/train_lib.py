@@ -57,6 +57,9 @@ def check_config(config):
                      f"{len(config.loss_weights)} entries but aggregation "
                      f"{config.model.aggregation!r} has {heads} heads; give one weight per head "
                      "(e.g. (0.4, 1.2) for srh, (1.0,) for stacked_gru, (0.5, 0.7, 1.0) for cnn3d)")
+  if config.model.regression == "window":
+    raise ValueError("config.model.regression = 'window' is for evaluation (evaluate.py, "
+                     "srh-predict): train with 'streaming' or 'volume'")
   if len(config.crop_size) != 2 or any(s % 16 or s < 256 for s in config.crop_size):
     raise ValueError(f"config.crop_size = {tuple(config.crop_size)} must be (height, width), "
                      "each a multiple of 16 and at least 256 (the model's smallest input)")

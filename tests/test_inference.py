@@ -118,3 +118,48 @@ def test_right_disparity_runs_the_mirrored_pair(monkeypatch):
   d_right = inference.right_disparity(None, left, right, max_disp=8)
   assert d_right.shape == (20, 40)
   np.testing.assert_array_equal(d_right[:, :35], 5)
+
+
+def _matching_apply(seen):
+  """A stand-in for `inference._jitted_apply`: per pixel of the padded, standardised pair, the
+  d in 0 .. max_disp with the least colour difference to the right pixel x - d (and a
+  confidence of 1 / (1 + d)); records each max_disp it is built for."""
+  def build(confidence=False, *, max_disp, **options):
+    del options
+    seen.append(max_disp)
+
+    def apply(variables, left, right):
+      del variables
+      left, right = np.asarray(left), np.asarray(right)
+      costs = np.full((max_disp + 1,) + left.shape[:3], np.inf)
+      for d in range(max_disp + 1):
+        costs[d, :, :, d:] = np.abs(left[:, :, d:] - right[:, :, :left.shape[2] - d]).sum(-1)
+      disparity = np.argmin(costs, 0).astype(np.float32)
+      return (disparity, {"std": 1 / (1 + disparity)}) if confidence else disparity
+    return apply
+  return build
+
+
+def test_scale_runs_the_resized_pair_and_scales_the_disparity_back(monkeypatch):
+  # left(x) = right(x - 3): bicubic upsampling by 2 makes it a shift of 6 px (away from the
+  # borders), the network's range 2 * 8, and the disparity resized back and halved is 3.
+  rng = np.random.default_rng(3)
+  right = rng.integers(0, 256, (40, 72, 3), dtype=np.uint8)
+  left = np.concatenate([rng.integers(0, 256, (40, 3, 3), dtype=np.uint8), right[:, :-3]], 1)
+  seen = []
+  monkeypatch.setattr(inference, "_jitted_apply", _matching_apply(seen))
+  disparity, confidence = inference.predict(None, left, right, max_disp=8, scale=2.0,
+                                            confidence=True)
+  assert seen == [16]
+  assert disparity.shape == confidence.shape == (40, 72) and disparity.dtype == np.float32
+  np.testing.assert_allclose(disparity[2:-2, 8:-2], 3, atol=1e-5)
+  np.testing.assert_allclose(confidence[2:-2, 8:-2], 1 / 7, atol=1e-5)  # of the 6 px match
+  # A batch gives each pair's map.
+  batched = inference.predict(None, np.stack([left, left]), np.stack([right, right]),
+                              max_disp=8, scale=2.0)
+  assert batched.shape == (2, 40, 72)
+  np.testing.assert_array_equal(batched[1], disparity)
+  inference.predict(None, left, right, max_disp=10, scale=1.5)
+  assert seen[-1] == 16  # the range 10 * 1.5 = 15, rounded up to a multiple of 4
+  with pytest.raises(ValueError, match="scale must be positive, got 0"):
+    inference.predict(None, left, right, max_disp=8, scale=0)

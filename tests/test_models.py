@@ -1,5 +1,7 @@
 """SRH-Net: the scanned sweep, rematerialisation modes, parameter counts, input checks."""
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -9,6 +11,7 @@ import pytest
 from srh_jax.models import aggregation
 from srh_jax.models import cost
 from srh_jax.models import features
+from srh_jax.models import regression
 from srh_jax.models import srhnet
 
 SIZE = 256  # the smallest image the feature extractor accepts
@@ -198,6 +201,16 @@ def test_training_log_distributions_are_what_the_disparities_average(srh_model, 
     np.testing.assert_allclose(np.sum(p * k, 1), np.asarray(d), atol=1e-3)
   with pytest.raises(ValueError, match="log_prob=True is for training"):
     model.apply(variables, left, right, log_prob=True)
+
+
+def test_window_regression_is_the_volume_s_when_the_window_spans_the_range(srh_model,
+                                                                          monkeypatch):
+  model, variables, left, right, disp = srh_model
+  windowed = srhnet.SRHNet(max_disp=16, regression="window")
+  monkeypatch.setattr(regression, "window", functools.partial(regression.window, radius=16))
+  np.testing.assert_allclose(windowed.apply(variables, left, right), disp, atol=1e-4)
+  with pytest.raises(ValueError, match="regression='window' is for evaluation"):
+    windowed.apply(variables, left, right, train=True, mutable=["batch_stats"])
 
 
 def test_variables_serve_a_different_max_disp(srh_model):

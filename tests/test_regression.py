@@ -78,3 +78,48 @@ def test_streaming_gradient_keeps_no_full_resolution_plane_per_disparity():
   grad = jax.jit(jax.grad(lambda c: jnp.sum(regression.streaming(c, 192, 64, 128))))
   temp = grad.lower(costs).compile().memory_analysis().temp_size_in_bytes
   assert temp < 40 * 64 * 128 * 4
+
+
+def _window_costs(seed=0, max_disp=16, h=8, w=12):
+  return jax.random.normal(jax.random.PRNGKey(seed), (2, max_disp // 4 + 1, h // 4, w // 4)) * 3
+
+
+def test_a_window_covering_the_range_is_the_release_soft_argmin():
+  costs = _window_costs()
+  np.testing.assert_allclose(regression.window(costs, 16, 8, 12, radius=16),
+                             regression.volume(costs, 16, 8, 12), rtol=1e-5, atol=1e-5)
+
+
+def test_a_zero_window_is_the_most_probable_disparity():
+  costs = _window_costs(1)
+  prob = np.exp(np.asarray(regression.log_prob(costs, 16, 8, 12)))
+  np.testing.assert_allclose(regression.window(costs, 16, 8, 12, radius=0), prob.argmax(1),
+                             atol=1e-5)
+
+
+def test_the_window_keeps_the_mode_that_a_bimodal_mean_misses():
+  # Two planes of equal low cost, 0 and 16 px, and a higher one between: the release's mean
+  # lands near 8 px, between the modes; a +-4 px window around the argmax stays at one of them.
+  costs = np.full((1, 16 // 4 + 1, 1, 1), 10.0, np.float32)
+  costs[0, 0], costs[0, -1] = 0.0, 0.1
+  full = float(regression.volume(costs, 16, 4, 4)[0, 0, 0])
+  local = float(regression.window(costs, 16, 4, 4)[0, 0, 0])
+  assert 6 < full < 10
+  assert local < 1
+  # By hand: plane 0 (cost 0) upsampled to disparities 0 and 1 keeps cost 0 there (the
+  # half-pixel mapping clamps below plane 0's centre at 1.5); over k = 0 .. 4 the window
+  # averages k under p_k proportional to exp(-cost_k).
+  up = np.asarray(regression.log_prob(costs, 16, 4, 4))[0, :, 0, 0]
+  k = np.arange(5)
+  np.testing.assert_allclose(local, np.sum(k * np.exp(up[:5])) / np.sum(np.exp(up[:5])),
+                             rtol=1e-5)
+
+
+def test_window_with_confidence_is_the_window_and_the_whole_distribution_s_measures():
+  costs = _window_costs(2)
+  disp, measures = regression.regress_with_confidence(costs, 16, 8, 12, "window")
+  _, whole = regression.volume_with_confidence(costs, 16, 8, 12)
+  np.testing.assert_array_equal(disp, regression.window(costs, 16, 8, 12))
+  for name in regression.CONFIDENCE_MEASURES:
+    np.testing.assert_array_equal(measures[name], whole[name])
+  np.testing.assert_array_equal(regression.regress(costs, 16, 8, 12, "window"), disp)

@@ -157,6 +157,7 @@ def test_a_missing_init_checkpoint_is_named_before_any_model_work(tmp_path):
     ("eval_aggregate", "median", "eval_aggregate"),
     ("distribution_loss_weight", -0.5, "config.distribution_loss_weight"),
     ("distribution_loss_scale", 0.0, "config.distribution_loss_scale"),
+    ("eval_scale", 0.0, "config.eval_scale .* must be a finite number above 0, got 0.0"),
 ])
 def test_bad_config_names_the_field(field, value, match):
   config = _tiny_config(num_samples=1)
@@ -173,6 +174,10 @@ def test_bad_model_section_names_the_field():
   config = _tiny_config(num_samples=1)
   config.eval_max_disp = 18
   with pytest.raises(ValueError, match="config.eval_max_disp must be a positive multiple of 4"):
+    train_lib.check_config(config)
+  config = _tiny_config(num_samples=1)
+  config.model.regression = "window"
+  with pytest.raises(ValueError, match="config.model.regression = 'window' is for evaluation"):
     train_lib.check_config(config)
   config = _tiny_config(num_samples=1)
   with config.unlocked():

@@ -3,7 +3,13 @@
 "volume": the release's form. Stack the (B, D/4 + 1, h, w) costs, trilinearly upsample to
 (B, D + 1, H, W) (align_corners=False semantics), p = softmax(-cost), d = sum_k k p_k.
 
-"streaming": the same result with O(H * W) memory. Trilinear resizing is separable, so
+"window" (evaluation only): the soft-argmin restricted to |k - k*| <= WINDOW_RADIUS around each
+pixel's most probable disparity k* = argmax_k p_k, d = sum_window k p_k / sum_window p_k, through
+the full volume. Where p has two modes (a foreground and a background at an edge) the release's
+mean lies between them, wrong by several pixels; the window keeps the mode that wins (the
+single-modal weighted average of Chen et al., ICCV 2019, with a fixed radius).
+
+"streaming": the same result as "volume" with O(H * W) memory. Trilinear resizing is separable, so
 full-resolution plane k is (1 - a_k) S(c[j_k]) + a_k S(c[j_k + 1]), S the spatial
 bilinear resize of a low-resolution plane; an online softmax over k (running max,
 running sum of exp, running sum of k * exp) never holds more than a few planes.
@@ -33,7 +39,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-MODES = ("volume", "streaming")
+MODES = ("volume", "streaming", "window")
+# "window"'s radius in pixels: of +-1, 2, 4 and 8, +-4 gave the lowest bad-2 of the step-4500
+# weights on 16 out-of-style procedural validation pairs, and of +-2 and 4 the step-5000 ones'
+# (benchmarks/results/local_soft_argmin.md, from what is now benchmarks/test_time.py).
+WINDOW_RADIUS = 4
 CONFIDENCE_MEASURES = ("peak", "entropy", "std")
 # The measure `srh_jax.predict(..., confidence=True)` returns: the one whose sparsification AUC
 # was lowest on the out-of-style validation pairs (benchmarks/results/confidence_measures.md).
@@ -79,6 +89,16 @@ def volume(costs, max_disp, height, width):
   """(B, n, h, w) costs -> (B, H, W) disparity through the full (B, D + 1, H, W) volume."""
   prob = jnp.exp(log_prob(costs, max_disp, height, width))
   return jnp.sum(prob * jnp.arange(max_disp + 1, dtype=costs.dtype)[None, :, None, None], 1)
+
+
+def window(costs, max_disp, height, width, radius=WINDOW_RADIUS):
+  """(B, n, h, w) costs -> (B, H, W) disparity: the soft-argmin over |k - argmax_k p_k| <= radius
+  (the module docstring's "window"), through the full (B, D + 1, H, W) volume."""
+  prob = jnp.exp(log_prob(costs, max_disp, height, width))
+  k = jnp.arange(max_disp + 1, dtype=costs.dtype)[None, :, None, None]
+  # The window holds the maximum, so its sum is positive.
+  prob = jnp.where(jnp.abs(k - jnp.argmax(prob, 1)[:, None]) <= radius, prob, 0)
+  return jnp.sum(prob * k, 1) / jnp.sum(prob, 1)
 
 
 def confidence(peak, entropy, variance):
@@ -282,8 +302,9 @@ _streaming.defvjp(_streaming_fwd, _streaming_bwd)
 
 
 def regress(costs, max_disp, height, width, mode):
-  """Dispatches to `volume` or `streaming`; see the module docstring."""
-  return {"volume": volume, "streaming": streaming}[mode](costs, max_disp, height, width)
+  """Dispatches to `volume`, `streaming` or `window`; see the module docstring."""
+  return {"volume": volume, "streaming": streaming, "window": window}[mode](
+      costs, max_disp, height, width)
 
 
 def regress_with_confidence(costs, max_disp, height, width, mode):
@@ -293,11 +314,15 @@ def regress_with_confidence(costs, max_disp, height, width, mode):
   Args:
     costs: (B, n, h, w) cost stack.
     max_disp, height, width: the output range and size.
-    mode: "volume" or "streaming".
+    mode: "volume", "streaming" or "window" (its disparity; the measures describe the whole
+      distribution, as for the others).
 
   Returns:
     ((B, H, W) disparity, {measure: (B, H, W)}).
   """
+  if mode == "window":
+    return (window(costs, max_disp, height, width),
+            volume_with_confidence(costs, max_disp, height, width)[1])
   if mode == "volume" or costs.shape[1] < 2:
     return volume_with_confidence(costs, max_disp, height, width)
   fold = StreamingFold(costs.shape[1], max_disp, height, width, with_confidence=True)

@@ -61,7 +61,9 @@ class SRHNet(nn.Module):
     memory O(D), O(D) with smaller states, or about O(sqrt(D))); no effect on "cnn3d".
   remat_features: rematerialise the feature extractor's blocks in the backward pass
     (training keeps their inputs only; one more forward of the features).
-  regression: "volume" (the release) or "streaming" (same result, O(H * W) memory).
+  regression: "volume" (the release), "streaming" (same result, O(H * W) memory) or, for
+    evaluation only, "window" (the soft-argmin around each pixel's most probable disparity;
+    `regression.window`, O(D * H * W) memory).
   dtype: compute dtype of the features and the aggregation, "float32" or "bfloat16" (a name
     or the jnp type); regression runs in float32.
   conv_backend: "auto", "xla" or "onednn": where the 2-D convolutions and their gradients
@@ -127,6 +129,9 @@ class SRHNet(nn.Module):
       raise ValueError("SRHNet: confidence=True is for evaluation; call it with train=False")
     if log_prob and not train:
       raise ValueError("SRHNet: log_prob=True is for training; call it with train=True")
+    if train and self.regression == "window":
+      raise ValueError("SRHNet: regression='window' is for evaluation (its argmax has no "
+                       "gradient); train with 'volume' or 'streaming'")
     with conv.conv_backend(self.conv_backend):
       return self._disparities(left, right, train, confidence, log_prob)
 

@@ -42,7 +42,7 @@ import numpy as np
 MODES = ("volume", "streaming", "window")
 # "window"'s radius in pixels: of +-1, 2, 4 and 8, +-4 gave the lowest bad-2 of the step-4500
 # weights on 16 out-of-style procedural validation pairs, and of +-2 and 4 the step-5000 ones'
-# (benchmarks/results/local_soft_argmin.md, from what is now benchmarks/test_time.py).
+# (benchmarks/results/test_time.md).
 WINDOW_RADIUS = 4
 CONFIDENCE_MEASURES = ("peak", "entropy", "std")
 # The measure `srh_jax.predict(..., confidence=True)` returns: the one whose sparsification AUC

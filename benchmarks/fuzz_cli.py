@@ -127,6 +127,7 @@ def predict_cases(root):
       ("--max_disp 15", [*pair, "--pfm", "--random_init", "0", "--max_disp", "15"]),
       ("--scale 0", [*pair, "--pfm", "--random_init", "0", "--scale", "0"]),
       ("--scale nan", [*pair, "--pfm", "--random_init", "0", "--scale", "nan"]),
+      ("--scale 1,abc", [*pair, "--pfm", "--random_init", "0", "--scale", "1,abc"]),
       ("--max_disp -4", [*pair, "--pfm", "--random_init", "0", "--max_disp", "-4"]),
       ("--png with max_disp 256", [*pair, "--png", "--random_init", "0", "--max_disp", "256",
                                    "--out", j("out")]),

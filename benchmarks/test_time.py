@@ -1,13 +1,14 @@
 """Test-time options of `srh_jax.predict` on procedural validation pairs: window and scale.
 
   PYTHONPATH=. python benchmarks/test_time.py [--checkpoint=WEIGHTS] [--split=val_ood] \
-      [--num_images=16] [--radii=0,4] [--scales=1,1.5] [--out=benchmarks/results/test_time.md]
+      [--num_images=16] [--radii=0,4] [--scales=1,1.5,1+1.5] [--out=benchmarks/results/test_time.md]
 
 Radius 0 is the release's soft-argmin d = sum_k k p_k over the whole distribution p_k,
 k = 0 .. D (regression="volume"). Radius r > 0 is regression="window": the soft-argmin over
 |k - argmax_k p_k| <= r (`regression.window`, whose radius is `regression.WINDOW_RADIUS`; for
 this script's other radii it is replaced for the pass). Scale s is `predict(..., scale=s)`:
-the pair resized by s, the range D * s, the disparity resized back and divided by s. Every
+the pair resized by s, the range D * s, the disparity resized back and divided by s; s1+s2
+is `scale=(s1, s2)`, each pixel from the factor whose distribution is narrowest. Every
 (scale, radius) pair is scored on the same pairs with the same weights (default: the shipped
 ones), pooled over the valid pixels with gt < D of the split's first --num_images pairs of
 configs/pretrain.py's data, with the seconds per pair on this machine. Prints a table and
@@ -54,8 +55,9 @@ def main(argv=None):
   parser.add_argument("--num_images", type=int, default=16)
   parser.add_argument("--radii", type=common.csv(int), default="0,4",
                       help="comma-separated window radii (px; 0: the whole distribution)")
-  parser.add_argument("--scales", type=common.csv(float), default="1,1.5",
-                      help="comma-separated test-time scales")
+  parser.add_argument("--scales", type=common.csv(lambda v: tuple(map(float, v.split("+")))),
+                      default="1,1.5,1+1.5",
+                      help="comma-separated test-time scales; s1+s2: several, picked per pixel")
   parser.add_argument("--out", default="benchmarks/results/test_time.md")
   args = parser.parse_args(argv)
   config = pretrain.get_config()
@@ -81,7 +83,8 @@ def main(argv=None):
         seconds = (time.perf_counter() - start) / len(samples)
       m = metrics.compute(pred, gt, valid, max_disp=config.max_disp)
       name = "whole (release)" if radius == 0 else f"+-{radius}"
-      rows.append(f"| {scale:g} | {name} | {m['epe']:.3f} | {m['bad1']:.1f} | "
+      label = "+".join(f"{s:g}" for s in scale)
+      rows.append(f"| {label} | {name} | {m['epe']:.3f} | {m['bad1']:.1f} | "
                   f"{m['bad2']:.1f} | {m['bad3']:.1f} | {seconds:.2f} |")
       print(rows[-1], flush=True)
   table = "\n".join([

@@ -73,8 +73,9 @@ def get_config():
   config.num_eval_images = 200  # images evaluated during training (-1: the whole split)
   config.num_eval_images_to_log = 3  # disparity and error images written to TensorBoard
   config.eval_max_disp = -1  # disparity range at test time (-1: max_disp)
-  # Test-time resize factor (srh_jax.predict's scale; 1: the release's protocol).
-  config.eval_scale = 1.0
+  # Test-time resize factors (srh_jax.predict's scale; (1,): the release's protocol; several:
+  # each pixel from the factor whose disparity distribution is narrowest).
+  config.eval_scale = (1.0,)
   config.eval_aggregate = "pooled"  # top-level metrics: "pooled" over pixels or "mean_over_images"
   config.checkpoint_every_steps = 2000
   config.keep_checkpoints = 3

@@ -35,6 +35,14 @@ from srh_jax.models import srhnet
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
 
+def _scales(text):
+  """--scale's value: comma-separated factors -> tuple of floats."""
+  try:
+    return tuple(float(s) for s in text.split(","))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def find_pairs(left, right):
   """Pairs the inputs of the command line.
 
@@ -125,10 +133,11 @@ def _parse_args(argv):
                       "the release's form, same result; 'window' averages only +-"
                       f"{regression.WINDOW_RADIUS} px around each pixel's most probable "
                       "disparity (sharper at edges, memory grows with max_disp)")
-  parser.add_argument("--scale", type=float, default=1.0,
+  parser.add_argument("--scale", type=_scales, default=(1.0,),
                       help="resize the pair by this factor before the network and the disparity "
                       "back (default 1: the release's protocol; 1.5: finer matching at 2.25x the "
-                      "time)")
+                      "time); several, comma-separated (e.g. 1,2): each pixel from the factor "
+                      "whose disparity distribution is narrowest")
   args = parser.parse_args(argv)
   if args.color_scale not in ("pair", "folder"):
     try:
@@ -156,8 +165,9 @@ def _parse_args(argv):
     parser.error("--min_confidence filters --depth and --ply: add one of them")
   if not (math.isfinite(args.lr_threshold) and args.lr_threshold >= 0):
     parser.error(f"--lr_threshold must be a finite number >= 0, got {args.lr_threshold}")
-  if not (math.isfinite(args.scale) and args.scale > 0):
-    parser.error(f"--scale must be a finite number above 0, got {args.scale}")
+  if not all(math.isfinite(s) and s > 0 for s in args.scale):
+    parser.error("--scale must be finite numbers above 0, got "
+                 + ",".join(f"{s:g}" for s in args.scale))
   if args.max_disp is not None:
     try:
       srhnet.check_max_disp(args.max_disp, "--max_disp")

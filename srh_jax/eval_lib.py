@@ -43,9 +43,11 @@ def check_model_config(config):
   srhnet.check_max_disp(config.max_disp, "config.max_disp")
   if config.eval_max_disp > 0:
     srhnet.check_max_disp(config.eval_max_disp, "config.eval_max_disp")
-  if not (math.isfinite(eval_scale(config)) and eval_scale(config) > 0):
-    raise ValueError("config.eval_scale (the test-time resize factor, 1: the release's "
-                     f"protocol) must be a finite number above 0, got {config.eval_scale}")
+  if not (eval_scale(config) and all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0
+                                 for s in eval_scale(config))):
+    raise ValueError("config.eval_scale (the test-time resize factors, (1,): the release's "
+                     "protocol) must be finite numbers above 0, at least one, got "
+                     f"{config.eval_scale}")
   unknown = sorted(set(config.model) - set(_MODEL_FIELDS))
   if unknown:
     raise ValueError(f"config.model has unknown fields {unknown}: it holds SRHNet's fields "
@@ -59,9 +61,9 @@ def eval_max_disp(config):
 
 
 def eval_scale(config):
-  """The test-time resize factor (`srh_jax.predict`'s scale): config.eval_scale, 1 in configs
-  saved before it existed."""
-  return config.get("eval_scale", 1.0)
+  """The test-time resize factors (`srh_jax.predict`'s scale) as a tuple: config.eval_scale
+  (a number or a sequence), (1,) in configs saved before it existed."""
+  return tuple(np.atleast_1d(config.get("eval_scale", 1.0)).tolist())
 
 
 def image_indices(num_available, num_images):
@@ -224,7 +226,7 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_im
     predict = network_predictor(variables, options, max_disp, reliability, lr_threshold,
                                 eval_scale(config))
     method = {"checkpoint": os.path.abspath(checkpoint), "checkpoint_step": step,
-              "regression": options["regression"], "eval_scale": eval_scale(config)}
+              "regression": options["regression"], "eval_scale": list(eval_scale(config))}
   dataset = datasets.build(config.data, config.eval_split)
   os.makedirs(output_dir, exist_ok=True)
   prediction_dir = os.path.join(output_dir, "predictions")

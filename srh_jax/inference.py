@@ -53,6 +53,12 @@ def _jitted_apply(confidence=False, **model_options):
                                                             confidence=confidence))
 
 
+def _std_in_pixels(confidence, factor):
+  """The "std" confidence 1 / (1 + sigma) of a pass at resize factor `factor`, with sigma
+  in the original image's pixels (sigma / factor)."""
+  return 1 / (1 + (1 / confidence - 1) / factor)
+
+
 def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0,
             **model_options):
   """Disparity of the left view for uint8 image pairs of any size.
@@ -71,8 +77,10 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
       too; a measure of `regression.CONFIDENCE_MEASURES` ("peak", "entropy", "std"); or
       "all" for a dict of every measure.
     scale: test-time resize factor (1: the release's protocol). Above 1 the cost maps sample
-      the scene more finely, at scale^2 the compute (e.g. 1.5 for the shipped weights:
-      benchmarks/results/test_time.md).
+      the scene more finely, at scale^2 the compute (benchmarks/results/test_time.md). A
+      sequence of factors runs the network at each, and each pixel takes the disparity (and
+      confidences) of the factor whose distribution is narrowest (the smallest standard
+      deviation in this image's pixels), e.g. (1, 1.5) for the shipped weights.
     **model_options: further `SRHNet` fields (aggregation, regression, dtype, ...).
 
   Returns:
@@ -84,12 +92,26 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
   if measure and measure not in regression.CONFIDENCE_MEASURES + ("all",):
     raise ValueError(f"predict: confidence must be True, False, 'all' or one of "
                      f"{regression.CONFIDENCE_MEASURES}, got {confidence!r}")
+  scales = tuple(np.atleast_1d(scale).tolist())
+  if not (scales and all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0
+                           for s in scales)):
+    raise ValueError(f"predict: scale must be a finite number above 0 or a sequence of them, "
+                     f"got {scale!r}")
+  if len(scales) > 1:
+    runs = [predict(variables, left, right, max_disp=max_disp, confidence="all", scale=s,
+                    **model_options) for s in scales]
+    narrowest = np.stack([m["std"] for _, m in runs]).argmax(0)[None]  # 1 / (1 + sigma)
+    pick = lambda maps: np.take_along_axis(np.stack(maps), narrowest, 0)[0]
+    disparity = pick([d for d, _ in runs])
+    if not measure:
+      return disparity
+    measures = {k: pick([m[k] for _, m in runs]) for k in runs[0][1]}
+    return disparity, measures if measure == "all" else measures[measure]
+  scale, = scales
   left, batched = _as_batch(left, "left")
   right, _ = _as_batch(right, "right")
   if left.shape != right.shape:
     raise ValueError(f"left and right images differ in shape: {left.shape} vs {right.shape}")
-  if not scale > 0:
-    raise ValueError(f"predict: scale must be positive, got {scale}")
   b, h, w, _ = left.shape
   if scale != 1:
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
@@ -106,8 +128,13 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
     if not measure:
       return back(out) / factor
     disparity, measures = out
-    measures = ({k: back(m) for k, m in measures.items()} if measure == "all"
-                else back(measures))
+    if measure == "all":
+      measures = {k: back(m) for k, m in measures.items()}
+      measures["std"] = _std_in_pixels(measures["std"], factor)
+    else:
+      measures = back(measures)
+      if measure == "std":
+        measures = _std_in_pixels(measures, factor)
     return back(disparity) / factor, measures
   ph, pw = padded_size(h, w)
   pad = ((0, 0), (ph - h, 0), (pw - w, 0), (0, 0))

@@ -153,7 +153,8 @@ def test_scale_runs_the_resized_pair_and_scales_the_disparity_back(monkeypatch):
   assert seen == [16]
   assert disparity.shape == confidence.shape == (40, 72) and disparity.dtype == np.float32
   np.testing.assert_allclose(disparity[2:-2, 8:-2], 3, atol=1e-5)
-  np.testing.assert_allclose(confidence[2:-2, 8:-2], 1 / 7, atol=1e-5)  # of the 6 px match
+  # The stand-in's sigma is its disparity: 6 px at the network, 3 px in the image's pixels.
+  np.testing.assert_allclose(confidence[2:-2, 8:-2], 1 / 4, atol=1e-5)
   # A batch gives each pair's map.
   batched = inference.predict(None, np.stack([left, left]), np.stack([right, right]),
                               max_disp=8, scale=2.0)
@@ -161,5 +162,43 @@ def test_scale_runs_the_resized_pair_and_scales_the_disparity_back(monkeypatch):
   np.testing.assert_array_equal(batched[1], disparity)
   inference.predict(None, left, right, max_disp=10, scale=1.5)
   assert seen[-1] == 16  # the range 10 * 1.5 = 15, rounded up to a multiple of 4
-  with pytest.raises(ValueError, match="scale must be positive, got 0"):
+  with pytest.raises(ValueError, match="scale must be a finite number above 0 or a sequence "
+                     "of them, got 0"):
     inference.predict(None, left, right, max_disp=8, scale=0)
+
+
+def test_several_scales_take_each_pixel_from_the_narrowest_distribution(monkeypatch):
+  # A stand-in network: at scale 1 (range 8) disparity 1 px with sigma 0.5 px on even columns
+  # and 4 px on odd ones; at scale 2 (range 16) disparity 4 px at the network (2 px in the
+  # image's pixels) with sigma 2 px there (1 px in the image's). So even columns take scale
+  # 1's disparity and confidences, odd columns scale 2's.
+  def build(confidence=False, *, max_disp, **options):
+    del options
+    assert confidence
+
+    def apply(variables, left, right):
+      del variables, right
+      shape = np.asarray(left).shape[:3]
+      if max_disp == 8:
+        d, sigma, peak = 1.0, np.where(np.arange(shape[2]) % 2 == 0, 0.5, 4.0), 0.1
+      else:
+        d, sigma, peak = 4.0, 2.0, 0.9
+      ones = np.ones(shape, np.float32)
+      return d * ones, {"std": 1 / (1 + sigma * ones), "peak": peak * ones}
+    return apply
+
+  monkeypatch.setattr(inference, "_jitted_apply", build)
+  image = np.zeros((40, 72, 3), np.uint8)  # even width: the padding keeps column parity
+  disparity, measures = inference.predict(None, image, image, max_disp=8, scale=(1, 2),
+                                          confidence="all")
+  even = np.arange(72) % 2 == 0
+  np.testing.assert_allclose(disparity, np.where(even, 1.0, 2.0)[None].repeat(40, 0), atol=1e-6)
+  np.testing.assert_allclose(measures["std"][0], np.where(even, 1 / 1.5, 1 / 2), atol=1e-6)
+  np.testing.assert_allclose(measures["peak"][0], np.where(even, 0.1, 0.9), atol=1e-6)
+  only, std = inference.predict(None, image, image, max_disp=8, scale=[1, 2], confidence=True)
+  np.testing.assert_array_equal(only, disparity)
+  np.testing.assert_array_equal(std, measures["std"])
+  np.testing.assert_array_equal(inference.predict(None, image, image, max_disp=8, scale=(1, 2)),
+                                disparity)
+  with pytest.raises(ValueError, match=r"got \(1, nan\)"):
+    inference.predict(None, image, image, max_disp=8, scale=(1, float("nan")))

@@ -157,7 +157,8 @@ def test_a_missing_init_checkpoint_is_named_before_any_model_work(tmp_path):
     ("eval_aggregate", "median", "eval_aggregate"),
     ("distribution_loss_weight", -0.5, "config.distribution_loss_weight"),
     ("distribution_loss_scale", 0.0, "config.distribution_loss_scale"),
-    ("eval_scale", 0.0, "config.eval_scale .* must be a finite number above 0, got 0.0"),
+    ("eval_scale", (1.0, 0.0), r"config.eval_scale .* must be finite numbers above 0, at "
+     r"least one, got \(1.0, 0.0\)"),
 ])
 def test_bad_config_names_the_field(field, value, match):
   config = _tiny_config(num_samples=1)

@@ -165,14 +165,12 @@ def _parse_args(argv):
     parser.error("--min_confidence filters --depth and --ply: add one of them")
   if not (math.isfinite(args.lr_threshold) and args.lr_threshold >= 0):
     parser.error(f"--lr_threshold must be a finite number >= 0, got {args.lr_threshold}")
-  if not all(math.isfinite(s) and s > 0 for s in args.scale):
-    parser.error("--scale must be finite numbers above 0, got "
-                 + ",".join(f"{s:g}" for s in args.scale))
-  if args.max_disp is not None:
-    try:
+  try:
+    inference.check_scale(args.scale, "--scale")
+    if args.max_disp is not None:
       srhnet.check_max_disp(args.max_disp, "--max_disp")
-    except ValueError as e:
-      parser.error(str(e))
+  except ValueError as e:
+    parser.error(str(e))
   return args
 
 

@@ -12,7 +12,6 @@ its top-level numbers are (config.eval_aggregate).
 import csv
 import dataclasses
 import json
-import math
 import os
 
 from absl import logging
@@ -43,11 +42,7 @@ def check_model_config(config):
   srhnet.check_max_disp(config.max_disp, "config.max_disp")
   if config.eval_max_disp > 0:
     srhnet.check_max_disp(config.eval_max_disp, "config.eval_max_disp")
-  if not (eval_scale(config) and all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0
-                                 for s in eval_scale(config))):
-    raise ValueError("config.eval_scale (the test-time resize factors, (1,): the release's "
-                     "protocol) must be finite numbers above 0, at least one, got "
-                     f"{config.eval_scale}")
+  eval_scale(config)
   unknown = sorted(set(config.model) - set(_MODEL_FIELDS))
   if unknown:
     raise ValueError(f"config.model has unknown fields {unknown}: it holds SRHNet's fields "
@@ -62,8 +57,10 @@ def eval_max_disp(config):
 
 def eval_scale(config):
   """The test-time resize factors (`srh_jax.predict`'s scale) as a tuple: config.eval_scale
-  (a number or a sequence), (1,) in configs saved before it existed."""
-  return tuple(np.atleast_1d(config.get("eval_scale", 1.0)).tolist())
+  (a number or a sequence), (1,) in configs saved before it existed; ValueError naming the
+  field unless each is a finite number above 0."""
+  return inference.check_scale(config.get("eval_scale", 1.0), "config.eval_scale (the "
+                               "test-time resize factors, (1,): the release's protocol)")
 
 
 def image_indices(num_available, num_images):

@@ -53,6 +53,18 @@ def _jitted_apply(confidence=False, **model_options):
                                                             confidence=confidence))
 
 
+def check_scale(scale, name="scale"):
+  """`predict`'s test-time resize factors (a number or a sequence) as a tuple; raises
+  ValueError, naming `name` (e.g. "--scale"), unless there is at least one and each is a
+  finite number above 0."""
+  scales = tuple(np.atleast_1d(scale).tolist())
+  if not (scales and all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0
+                         for s in scales)):
+    raise ValueError(f"{name} must be a finite number above 0 or a sequence of them, "
+                     f"got {scale!r}")
+  return scales
+
+
 def _std_in_pixels(confidence, factor):
   """The "std" confidence 1 / (1 + sigma) of a pass at resize factor `factor`, with sigma
   in the original image's pixels (sigma / factor)."""
@@ -92,11 +104,7 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
   if measure and measure not in regression.CONFIDENCE_MEASURES + ("all",):
     raise ValueError(f"predict: confidence must be True, False, 'all' or one of "
                      f"{regression.CONFIDENCE_MEASURES}, got {confidence!r}")
-  scales = tuple(np.atleast_1d(scale).tolist())
-  if not (scales and all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0
-                           for s in scales)):
-    raise ValueError(f"predict: scale must be a finite number above 0 or a sequence of them, "
-                     f"got {scale!r}")
+  scales = check_scale(scale, "predict: scale")
   if len(scales) > 1:
     runs = [predict(variables, left, right, max_disp=max_disp, confidence="all", scale=s,
                     **model_options) for s in scales]

@@ -42,7 +42,7 @@ def test_every_bad_invocation_is_one_line_before_the_model(root):
   assert "a.png would both write" in results["two inputs, one stem"][1]
   assert "nope.png does not exist" in results["missing left"][1]
   assert "--focal must be a finite number above 0, got 0.0" in results["--focal 0"][1]
-  assert "--scale must be finite numbers above 0, got nan" in results["--scale nan"][1]
+  assert "--scale must be a finite number above 0 or a sequence of them, got (nan,)" in results["--scale nan"][1]
   assert "short.txt: cam0='[100]'" in results["calib cam0=[100]"][1]
   assert "corrupt cannot be read" in results["--checkpoint corrupt"][1]
   assert "out_file" in results["--out is a file"][1]

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from srh_jax import checkpoints
+from srh_jax import inference
 from srh_jax import train_lib
 from srh_jax import train_step
 from srh_jax.data import pipeline
@@ -157,8 +158,8 @@ def test_a_missing_init_checkpoint_is_named_before_any_model_work(tmp_path):
     ("eval_aggregate", "median", "eval_aggregate"),
     ("distribution_loss_weight", -0.5, "config.distribution_loss_weight"),
     ("distribution_loss_scale", 0.0, "config.distribution_loss_scale"),
-    ("eval_scale", (1.0, 0.0), r"config.eval_scale .* must be finite numbers above 0, at "
-     r"least one, got \(1.0, 0.0\)"),
+    ("eval_scale", (1.0, 0.0), r"config.eval_scale .* must be a finite number above 0 or a "
+     r"sequence of them, got \(1.0, 0.0\)"),
 ])
 def test_bad_config_names_the_field(field, value, match):
   config = _tiny_config(num_samples=1)
@@ -223,10 +224,7 @@ def test_learning_rate_drops_at_the_configured_epoch():
 
 def test_distribution_loss_adds_its_weighted_kl_to_the_release_loss():
   model = srhnet.SRHNet(max_disp=16)
-  image = jax.ShapeDtypeStruct((1, 256, 256, 3), np.float32)
-  abstract = jax.eval_shape(model.init, jax.random.key(0), image, image)
-  rng = np.random.default_rng(0)  # any variables do; random ones skip compiling init
-  variables = jax.tree.map(lambda a: 0.1 * rng.standard_normal(a.shape, np.float32), abstract)
+  variables = inference.random_variables(max_disp=16)  # any variables do
   dataset = synthetic.SyntheticDataset(seed=0, length=1, height=256, width=256, max_disp=16)
   batch = next(pipeline.make_train_iterator(
       dataset, batch_size=1, crop_size=(256, 256), seed=0,
@@ -260,16 +258,13 @@ def test_distribution_loss_adds_its_weighted_kl_to_the_release_loss():
 _TWO_DEVICE_SCRIPT = """
 import jax
 import numpy as np
-from srh_jax import sharding, train_step
+from srh_jax import inference, sharding, train_step
 from srh_jax.data import pipeline, synthetic, transforms
 from srh_jax.models import srhnet
 
 assert len(jax.devices()) == 2, jax.devices()
 model = srhnet.SRHNet(max_disp=16)
-image = jax.ShapeDtypeStruct((1, 256, 256, 3), np.float32)
-abstract = jax.eval_shape(model.init, jax.random.key(0), image, image)
-rng = np.random.default_rng(0)  # any variables do; random ones skip compiling init
-variables = jax.tree.map(lambda a: 0.1 * rng.standard_normal(a.shape, np.float32), abstract)
+variables = inference.random_variables(max_disp=16)  # any variables do
 dataset = synthetic.SyntheticDataset(seed=0, length=2, height=256, width=256, max_disp=16)
 batch = next(pipeline.make_train_iterator(dataset, batch_size=2, crop_size=(256, 256), seed=0,
                                           augment=transforms.default_augment_config(), max_disp=16))

@@ -1,0 +1,26 @@
+"""The training campaign: configs/pretrain.py's data and model, continued toward 30,000 steps.
+
+  python train.py --config=configs/campaign.py --workdir=$HOME/srh_runs/campaign \
+      --config.init_checkpoint=srh_jax/weights/srhnet_synthetic.npz
+
+The campaign starts from the shipped weights of global step 5,000 (so its step s is global step
+5,000 + s) with a fresh Adam at 1e-3, the paper's rate, for most of its length, then drops it
+tenfold twice for sub-pixel precision. The run outlives machines through its portable state
+(campaign/README.md): the last checkpoint's parameters, BatchNorm statistics, Adam moments and
+data-iterator position in one file of the repository.
+"""
+
+from configs import pretrain
+
+TRAIN_STEPS = 25_000  # campaign steps, after the 5,000 of the shipped weights
+LR_DROP_STEPS = (15_000, 22_000)  # 1e-3, then 1e-4, then 1e-5
+
+
+def get_config():
+  """Returns the campaign's ConfigDict."""
+  config = pretrain.get_config()
+  config.num_train_steps = TRAIN_STEPS
+  config.lr_drop_epochs = tuple(step / pretrain.PAIRS for step in LR_DROP_STEPS)
+  config.checkpoint_every_steps = 100
+  config.keep_checkpoints = 3
+  return config

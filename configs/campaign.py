@@ -21,6 +21,7 @@ def get_config():
   config = pretrain.get_config()
   config.num_train_steps = TRAIN_STEPS
   config.lr_drop_epochs = tuple(step / pretrain.PAIRS for step in LR_DROP_STEPS)
+  config.seed = 2  # a pair order that neither earlier run drew
   config.checkpoint_every_steps = 100
   config.keep_checkpoints = 3
   return config

@@ -10,7 +10,7 @@
 folder), a variables checkpoint (converted release weights) or a released .pth file. The
 config defaults to the one saved with a training checkpoint; --config replaces it (needed
 for the other two), and configs/checkpoint.py:PATH loads the saved one for flags to edit.
---baseline=sgbm scores OpenCV's StereoSGBM (srh_jax/baselines.py) instead of a checkpoint,
+--baseline=sgbm scores OpenCV's StereoSGBM (srh_jax/evaluation/baselines.py) instead of a checkpoint,
 through the same protocol (it needs --config).
 Writes OUT/metrics.json, OUT/per_image.csv and, with --save_predictions, OUT/predictions/ (PFM
 and colour-mapped PNG). The test-time disparity range is config.eval_max_disp (default:
@@ -24,7 +24,7 @@ from absl import app
 from absl import flags
 from ml_collections import config_flags
 
-from srh_jax import eval_lib
+from srh_jax.evaluation import loop as eval_loop
 from srh_jax import logs
 
 _CHECKPOINT = flags.DEFINE_string(
@@ -53,8 +53,8 @@ def main(argv):
     raise app.UsageError("pass either --checkpoint or --baseline")
   if _BASELINE.value and flags.FLAGS.config is None:
     raise app.UsageError("--baseline needs --config (the dataset and split to score)")
-  config = flags.FLAGS.config or eval_lib.saved_config(_CHECKPOINT.value)
-  summary = eval_lib.evaluate_checkpoint(config, _CHECKPOINT.value, _OUTPUT_DIR.value,
+  config = flags.FLAGS.config or eval_loop.saved_config(_CHECKPOINT.value)
+  summary = eval_loop.evaluate_checkpoint(config, _CHECKPOINT.value, _OUTPUT_DIR.value,
                                          baseline=_BASELINE.value, num_images=_NUM_IMAGES.value,
                                          save_predictions=_SAVE_PREDICTIONS.value,
                                          reliability=_RELIABILITY.value and not _BASELINE.value,

@@ -1,4 +1,4 @@
-"""Trains SRH-Net: a thin entry point around `srh_jax.train_lib.train_and_evaluate`.
+"""Trains SRH-Net: a thin entry point around `srh_jax.train.loop.train_and_evaluate`.
 
   python train.py --config=configs/synthetic.py --workdir=/tmp/srh_synthetic
   python train.py --config=configs/sceneflow.py --workdir=runs/sceneflow \
@@ -19,7 +19,7 @@ from absl import logging
 from ml_collections import config_flags
 
 from srh_jax import logs
-from srh_jax import train_lib
+from srh_jax.train import loop as train_loop
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for checkpoints and logs.", required=True)
 config_flags.DEFINE_config_file("config", "configs/synthetic.py", "Training configuration file.",
@@ -31,8 +31,8 @@ def main(argv):
     raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
   logs.quiet_libraries(__file__)
   try:
-    train_lib.train_and_evaluate(flags.FLAGS.config, _WORKDIR.value)
-  except train_lib.Interrupted as e:
+    train_loop.train_and_evaluate(flags.FLAGS.config, _WORKDIR.value)
+  except train_loop.Interrupted as e:
     logging.warning("%s", e)
     sys.exit(e.exit_code)
   except (ValueError, OSError) as e:

@@ -7,7 +7,7 @@ wall times, the medians and the paired ratios. The variants:
   default      XLA's convolutions, XLA:CPU's default scheduler (evaluation as the project runs it)
   memory       XLA's convolutions, the memory-optimised scheduler
   concurrency  XLA's convolutions, the concurrency-optimised scheduler
-  onednn       oneDNN's 2-D convolutions (`srh_jax.kernels.onednn`), default scheduler
+  onednn       oneDNN's 2-D convolutions (`srh_jax.ops.onednn`), default scheduler
   onednn_memory  oneDNN's, memory-optimised scheduler (training as train.py runs it on CPU)
   onednn_memory_features  the same, with the feature extractor rematerialised (remat_features)
 
@@ -23,8 +23,8 @@ import jax
 import numpy as np
 
 from benchmarks import common
-from srh_jax import host_memory
 from srh_jax.models import srhnet
+from srh_jax.train import host_memory
 
 _CONCURRENCY = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED"}
 _MEMORY = host_memory.CPU_MEMORY_SCHEDULER

@@ -21,11 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srh_jax import host_memory
-from srh_jax import train_step
 from srh_jax.models import aggregation
 from srh_jax.models import cost
 from srh_jax.ops import conv
+from srh_jax.train import host_memory
+from srh_jax.train import step as train_step
 
 # Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.
 LOSS_WEIGHTS = {"srh": (0.4, 1.2), "stacked_gru": (1.0,), "cnn3d": (0.5, 0.7, 1.0)}

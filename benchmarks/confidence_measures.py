@@ -22,13 +22,13 @@ import ml_collections
 import numpy as np
 
 from benchmarks import common
-from srh_jax import checkpoints
+from srh_jax.checkpoints import formats
+from srh_jax.data import datasets
+from srh_jax.evaluation import metrics
 from srh_jax import geometry
 from srh_jax import inference
-from srh_jax import metrics
-from srh_jax import visualize
-from srh_jax.data import datasets
 from srh_jax.models import regression
+from srh_jax import visualize
 
 
 def main(argv=None):
@@ -44,12 +44,12 @@ def main(argv=None):
   args = parser.parse_args(argv)
 
   # The newest step, named explicitly: a running training may save (and delete) meanwhile.
-  step = checkpoints.training_step(args.checkpoint)
+  step = formats.training_step(args.checkpoint)
   step_dir = next(d for d in (args.checkpoint, os.path.join(args.checkpoint, str(step)),
                               os.path.join(args.checkpoint, "checkpoints", str(step)))
                   if os.path.basename(os.path.normpath(d)) == str(step) and os.path.isdir(d))
-  config = ml_collections.ConfigDict(checkpoints.load_config(step_dir))
-  variables, _ = checkpoints.load_variables(step_dir)
+  config = ml_collections.ConfigDict(formats.load_config(step_dir))
+  variables, _ = formats.load_variables(step_dir)
   max_disp = config.max_disp
   # One compiled function serves both views (the right one is the mirrored pair).
   options = dict(max_disp=max_disp, confidence="all", **config.model)

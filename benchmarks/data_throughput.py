@@ -27,12 +27,12 @@ from absl import flags
 import cv2
 import numpy as np
 
-from srh_jax import visualize
 from srh_jax.data import datasets
-from srh_jax.data import io
 from srh_jax.data import pipeline
+from srh_jax.data import readers
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
+from srh_jax import visualize
 
 _HEIGHT = flags.DEFINE_integer("height", 256, "Pair height.")
 _WIDTH = flags.DEFINE_integer("width", 512, "Pair width.")
@@ -71,7 +71,7 @@ def _reader_row(height, width, count):
     for i in range(count):
       cv2.imwrite(os.path.join(root, "left", f"{i:04d}.png"), sample["left"][..., ::-1])
       cv2.imwrite(os.path.join(root, "right", f"{i:04d}.png"), sample["right"][..., ::-1])
-      io.write_pfm(os.path.join(root, "disparity", f"{i:04d}.pfm"), sample["disparity"])
+      readers.write_pfm(os.path.join(root, "disparity", f"{i:04d}.pfm"), sample["disparity"])
     config = datasets.default_data_config()
     config.name, config.root = "folder", root
     dataset = datasets.build(config, "train")

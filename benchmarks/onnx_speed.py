@@ -17,7 +17,7 @@ import numpy as np
 import onnxruntime
 
 from benchmarks import common
-from srh_jax import export
+from srh_jax.export import stablehlo
 from srh_jax import inference
 from srh_jax.ops import conv
 
@@ -40,7 +40,7 @@ def rows_for(max_disp, height, width, repeats, backends):
   left = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
   right = np.roll(left, -8, axis=1)
   start = time.perf_counter()
-  model = export.onnx_model(variables, height, width, max_disp, regression="streaming")
+  model = stablehlo.onnx_model(variables, height, width, max_disp, regression="streaming")
   convert_s = time.perf_counter() - start
   options = onnxruntime.SessionOptions()
   options.log_severity_level = 3

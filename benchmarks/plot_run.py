@@ -20,7 +20,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # pylint: disable=wrong-import-position
 
-from srh_jax import run_log  # pylint: disable=wrong-import-position
+from srh_jax.train import run_log  # pylint: disable=wrong-import-position
 
 
 def _records(path):

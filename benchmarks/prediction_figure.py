@@ -12,13 +12,13 @@ valid pixels with gt < max_disp (`metrics.compute`), and its error map. Prints t
 import argparse
 
 from configs import pretrain
-from srh_jax import baselines
-from srh_jax import checkpoints
-from srh_jax import inference
-from srh_jax import metrics
-from srh_jax import pretrained
-from srh_jax import visualize
+from srh_jax.checkpoints import formats
+from srh_jax.checkpoints import pretrained
 from srh_jax.data import datasets
+from srh_jax.evaluation import baselines
+from srh_jax.evaluation import metrics
+from srh_jax import inference
+from srh_jax import visualize
 
 
 def main(argv=None):
@@ -31,11 +31,11 @@ def main(argv=None):
   args = parser.parse_args(argv)
   config = pretrain.get_config()
   sample = datasets.build(config.data, args.split)[args.index]
-  variables, model_config = checkpoints.load_variables(args.checkpoint)
+  variables, model_config = formats.load_variables(args.checkpoint)
   left, right, gt, valid = sample["left"], sample["right"], sample["disparity"], sample["valid"]
   methods = {
       "SRH-Net": inference.predict(variables, left, right, max_disp=config.max_disp,
-                                   **checkpoints.model_options(model_config)),
+                                   **formats.model_options(model_config)),
       "StereoSGBM": baselines.sgbm(left, right, max_disp=config.max_disp),
   }
   rows = {}

@@ -15,9 +15,9 @@ import jax
 import numpy as np
 
 from configs import pretrain
-from srh_jax import host_memory
-from srh_jax import sharding
-from srh_jax import train_step
+from srh_jax.train import host_memory
+from srh_jax.train import sharding
+from srh_jax.train import step as train_step
 
 
 def main(specs):

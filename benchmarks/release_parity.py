@@ -2,7 +2,7 @@
 
 The release is tests/release_torch.py (its network in PyTorch, written from SPEC with its
 state_dict keys), loaded strictly with a random state_dict (BatchNorm statistics included)
-that `convert_pytorch.convert_state_dict` converts for ours. Rows, each ours against the
+that `pytorch.convert_state_dict` converts for ours. Rows, each ours against the
 release:
 - evaluation: `srh_jax.predict` on a uint8 pair of --size (no padding) against the release's
   float64 standardisation and network;
@@ -35,10 +35,10 @@ import torch
 
 from benchmarks import common
 from configs import default
+from srh_jax.checkpoints import pytorch
 import srh_jax
-from srh_jax import convert_pytorch
+from srh_jax.checkpoints import release_torch
 from srh_jax.models import srhnet
-from tests import release_torch
 
 # The release's loss weights (SPEC, Training).
 RELEASE_LOSS_WEIGHTS = (0.4, 1.2)
@@ -84,7 +84,7 @@ def main(argv=None):
   model = release_torch.ReleaseSRHNet(args.max_disp)
   state_dict = release_torch.random_state_dict(model, seed=args.seed)
   model.load_state_dict(state_dict, strict=True)
-  variables, _ = convert_pytorch.convert_state_dict(state_dict)
+  variables, _ = pytorch.convert_state_dict(state_dict)
   rng = np.random.default_rng(args.seed)
   rows = []
 

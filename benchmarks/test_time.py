@@ -26,11 +26,11 @@ import numpy as np
 
 from benchmarks import common
 from configs import pretrain
-from srh_jax import checkpoints
-from srh_jax import inference
-from srh_jax import metrics
-from srh_jax import pretrained
+from srh_jax.checkpoints import formats
+from srh_jax.checkpoints import pretrained
 from srh_jax.data import datasets
+from srh_jax.evaluation import metrics
+from srh_jax import inference
 from srh_jax.models import regression
 
 
@@ -64,14 +64,14 @@ def main(argv=None):
   config.data.synthetic_val_length = args.num_images  # pair i is the same at any length
   dataset = datasets.build(config.data, args.split)
   samples = [dataset[i] for i in range(args.num_images)]
-  variables, model_config = checkpoints.load_variables(args.checkpoint)
+  variables, model_config = formats.load_variables(args.checkpoint)
   gt = np.stack([s["disparity"] for s in samples])
   valid = np.stack([s["valid"] for s in samples])
 
   rows = []
   for scale in args.scales:
     for radius in args.radii:
-      options = dict(checkpoints.model_options(model_config),
+      options = dict(formats.model_options(model_config),
                      regression="window" if radius else "volume")
       with window_radius(radius):
         inference.predict(variables, samples[0]["left"], samples[0]["right"],

@@ -26,7 +26,7 @@ import ml_collections
 import numpy as np
 
 from benchmarks import common
-from srh_jax import checkpoints
+from srh_jax.checkpoints import formats
 from srh_jax.data import datasets
 from srh_jax.data import transforms
 from srh_jax.models import srhnet
@@ -92,9 +92,9 @@ def main(argv=None):
   parser.add_argument("--out", default="")
   args = parser.parse_args(argv)
 
-  config = ml_collections.ConfigDict(checkpoints.load_config(args.checkpoint))
-  variables, _ = checkpoints.load_variables(args.checkpoint)
-  step = checkpoints.training_step(args.checkpoint)
+  config = ml_collections.ConfigDict(formats.load_config(args.checkpoint))
+  variables, _ = formats.load_variables(args.checkpoint)
+  step = formats.training_step(args.checkpoint)
   model = srhnet.SRHNet(max_disp=config.max_disp,
                         **{**config.model, "batch_norm": "running"})
   predictors = _predictors(model, variables)

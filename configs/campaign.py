@@ -1,7 +1,7 @@
 """The training campaign: configs/pretrain.py's data and model, continued toward 30,000 steps.
 
   python train.py --config=configs/campaign.py --workdir=$HOME/srh_runs/campaign \
-      --config.init_checkpoint=srh_jax/weights/srhnet_synthetic.npz
+      --config.init_checkpoint=srh_jax/checkpoints/weights/srhnet_synthetic.npz
 
 The campaign starts from the shipped weights of global step 5,000 (so its step s is global step
 5,000 + s) with a fresh Adam at 1e-3, the paper's rate, for most of its length, then drops it

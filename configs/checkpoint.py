@@ -7,9 +7,9 @@ evaluate.py without --config evaluates on this config unchanged; this file is fo
 some of it (the data root on another machine, eval_max_disp, ...).
 """
 
-from srh_jax import eval_lib
+from srh_jax.evaluation import loop as eval_loop
 
 
 def get_config(checkpoint):
   """Returns the ConfigDict saved with the training checkpoint `checkpoint`."""
-  return eval_lib.saved_config(checkpoint)
+  return eval_loop.saved_config(checkpoint)

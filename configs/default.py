@@ -28,7 +28,7 @@ def get_config():
   config.model.regression = "streaming"
   config.model.dtype = "float32"  # "float32" or "bfloat16"
   # Where the 2-D convolutions run: "auto" (oneDNN on one CPU device where its library builds,
-  # see srh_jax/kernels/onednn.py; XLA elsewhere), "xla" or "onednn". The same function.
+  # see srh_jax/ops/onednn.py; XLA elsewhere), "xla" or "onednn". The same function.
   config.model.conv_backend = "auto"
   # Evaluation BatchNorm statistics: "running" (the release) or "per_image" (each image's own,
   # what training at batch 1 normalises with; srh_jax.models.features).
@@ -58,7 +58,7 @@ def get_config():
   config.loss_weights = (0.4, 1.2)
   # A loss on each head's distribution over disparities beside the smooth L1: this weight times
   # KL(q || p), q a Laplacian of scale distribution_loss_scale px around the ground truth
-  # (srh_jax/losses.py). 0 trains with the release's loss only. It holds the full-resolution
+  # (srh_jax/train/losses.py). 0 trains with the release's loss only. It holds the full-resolution
   # (B, D + 1, H, W) distribution, so training memory grows with D whatever model.regression is.
   config.distribution_loss_weight = 0.0
   config.distribution_loss_scale = 1.0
@@ -85,7 +85,7 @@ def get_config():
   # (fewer buffer bytes; measured in docs/benchmarks.md).
   config.cpu_memory_scheduler = True
 
-  # Multi-process training (srh_jax/sharding.py): call jax.distributed.initialize() with the
+  # Multi-process training (srh_jax/train/sharding.py): call jax.distributed.initialize() with the
   # fields below that are set; the unset ones ("", -1) are detected from the environment (SLURM,
   # Open MPI, Cloud TPU). Elsewhere set all three, e.g. 127.0.0.1:12345, 2 and 0 / 1 for two
   # processes on one machine. On CPU the processes communicate through gloo.

@@ -23,14 +23,14 @@ import time
 
 import numpy as np
 
-from srh_jax import checkpoints
+from srh_jax.checkpoints import formats
+from srh_jax.checkpoints import pretrained
+from srh_jax.data import readers
 from srh_jax import geometry
 from srh_jax import inference
-from srh_jax import pretrained
-from srh_jax import visualize
-from srh_jax.data import io
 from srh_jax.models import regression
 from srh_jax.models import srhnet
+from srh_jax import visualize
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
@@ -94,7 +94,7 @@ def _parse_args(argv):
   weights.add_argument("--checkpoint", help="a training run's workdir or checkpoint folder, a "
                        "variables checkpoint (python -m srh_jax.checkpoints converts a .pth), "
                        "a weights file, or a released PyTorch .pth file (needs torch); default: "
-                       "the weights shipped with the package (srh_jax.pretrained)")
+                       "the weights shipped with the package (srh_jax.checkpoints.pretrained)")
   weights.add_argument("--random_init", type=int, metavar="SEED",
                        help="random weights: for timing and memory checks only")
   parser.add_argument("--max_disp", type=int,
@@ -181,7 +181,7 @@ def _load_weights(args):
   if args.checkpoint is None:
     return pretrained.load()
   try:
-    return checkpoints.load_variables(args.checkpoint)
+    return formats.load_variables(args.checkpoint)
   except (OSError, ValueError):
     raise
   # orbax and torch report a corrupt or partial checkpoint with whatever type comes up.
@@ -202,7 +202,7 @@ def _calibrations(args, pairs):
     if args.focal is not None:
       calibrations[left_path] = (args.focal, args.baseline, args.doffs, None, None)
       continue
-    calib = io.read_calib(os.path.join(os.path.dirname(left_path), "calib.txt")
+    calib = readers.read_calib(os.path.join(os.path.dirname(left_path), "calib.txt")
                           if args.calib == "auto" else args.calib)
     calibrations[left_path] = (calib["focal_length"], calib["baseline"], calib["doffs"],
                                *geometry.principal_point(calib))
@@ -239,7 +239,7 @@ def _outputs(args, pairs):
 
 def _read_pair(left_path, right_path):
   """The pair's uint8 RGB images; ValueError unless they have one size."""
-  left, right = io.read_image(left_path), io.read_image(right_path)
+  left, right = readers.read_image(left_path), readers.read_image(right_path)
   if left.shape != right.shape:
     raise ValueError(f"{left_path} is {left.shape[1]}x{left.shape[0]} but {right_path} is "
                      f"{right.shape[1]}x{right.shape[0]}: a rectified pair has one size")
@@ -268,7 +268,7 @@ def main(argv=None):
     h, w, _ = left.shape
     start = time.perf_counter()
     options = dict(max_disp=max_disp, regression=args.regression, scale=args.scale,
-                   **checkpoints.model_options(model_config))
+                   **formats.model_options(model_config))
     if args.confidence or args.min_confidence is not None or args.lr_check:
       checks = inference.predict_with_checks(
           variables, left, right, lr_threshold=args.lr_threshold if args.lr_check else None,
@@ -283,13 +283,13 @@ def main(argv=None):
 
     output = outputs[left_path]
     if args.pfm:
-      io.write_pfm(output[".pfm"], disparity)
+      readers.write_pfm(output[".pfm"], disparity)
     if args.png:
-      io.write_kitti_disparity(output[".png"], disparity)
+      readers.write_kitti_disparity(output[".png"], disparity)
     if args.npy:
       np.save(output[".npy"], disparity)
     if args.confidence:
-      io.write_pfm(output["_confidence.pfm"], checks["confidence"])
+      readers.write_pfm(output["_confidence.pfm"], checks["confidence"])
       if args.color:
         visualize.write_png(output["_confidence.png"], visualize.colorize_disparity(
             checks["confidence"], vmin=0.0, vmax=1.0, cmap="viridis"))
@@ -305,7 +305,7 @@ def main(argv=None):
       if args.lr_check:
         depth[~checks["lr_consistent"]] = np.inf
       if args.depth:
-        io.write_pfm(output["_depth.pfm"], depth)
+        readers.write_pfm(output["_depth.pfm"], depth)
       if args.ply:
         geometry.write_ply(output[".ply"], *geometry.point_cloud(depth, left, focal, cx, cy))
     if args.color and args.color_scale == "folder":

@@ -1,6 +1,6 @@
 """Inference on arbitrary images: standardise, pad to the model's grid, run, crop back.
 
-  variables, model_config = checkpoints.load_variables("converted/kitti")
+  variables, model_config = formats.load_variables("converted/kitti")
   disparity = srh_jax.predict(variables, left_uint8, right_uint8, max_disp=192)
   disparity, confidence = srh_jax.predict(variables, left, right, confidence=True)
   d_right = inference.right_disparity(variables, left, right)      # for geometry.lr_consistency
@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srh_jax import geometry
 from srh_jax.data import transforms
+from srh_jax import geometry
 from srh_jax.models import regression
 from srh_jax.models import srhnet
 

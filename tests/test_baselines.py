@@ -1,4 +1,4 @@
-"""Tests of srh_jax.baselines: hole filling by hand, SGBM on a pair with a known shift."""
+"""Tests of srh_jax.evaluation.baselines: hole filling by hand, SGBM on a pair with a known shift."""
 
 import json
 import subprocess
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from configs import synthetic
-from srh_jax import baselines
 from srh_jax.data import datasets
+from srh_jax.evaluation import baselines
 
 
 def test_fill_invalid_takes_the_smaller_neighbour():

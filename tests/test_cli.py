@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from srh_jax import cli
+from srh_jax.data import readers
 from srh_jax import visualize
-from srh_jax.data import io
 import test_geometry
 
 H, W, MAX_DISP = 200, 250, 16
@@ -95,11 +95,11 @@ def test_single_pair_outputs(tmp_path, capsys):
   disparity = np.load(out / "left.npy")
   assert disparity.shape == (H, W) and disparity.dtype == np.float32
   assert 0 <= disparity.min() and disparity.max() <= MAX_DISP
-  np.testing.assert_array_equal(io.read_pfm(out / "left.pfm"), disparity)
-  kitti, valid = io.read_kitti_disparity(out / "left.png")
+  np.testing.assert_array_equal(readers.read_pfm(out / "left.pfm"), disparity)
+  kitti, valid = readers.read_kitti_disparity(out / "left.png")
   assert valid.all()
   np.testing.assert_allclose(kitti, disparity, atol=1 / 512 + 1e-6)
-  np.testing.assert_allclose(io.read_pfm(out / "left_depth.pfm"), 5000.0 / disparity, rtol=1e-5)
+  np.testing.assert_allclose(readers.read_pfm(out / "left_depth.pfm"), 5000.0 / disparity, rtol=1e-5)
   header, vertex = test_geometry.read_ply(out / "left.ply")
   assert f"element vertex {H * W}" in header
   # Pixel (x=7, y=5): X = (x - cx) Z / f with the principal point at the image centre.
@@ -140,7 +140,7 @@ def test_globs_calibration_and_folder_colour_scale(tmp_path):
   disparities = {}
   for scene, (_, focal, doffs, baseline) in scenes.items():
     disparity = disparities[scene] = np.load(out / scene / "im0.npy")
-    np.testing.assert_allclose(io.read_pfm(out / scene / "im0_depth.pfm"),
+    np.testing.assert_allclose(readers.read_pfm(out / scene / "im0_depth.pfm"),
                                baseline * focal / (disparity + doffs), rtol=1e-5)
     _, vertex = test_geometry.read_ply(out / scene / "im0.ply")
     z = baseline * focal / (disparity[0, 0] + doffs)
@@ -178,7 +178,7 @@ def test_confidence_and_lr_check_outputs_filter_depth_and_points(tmp_path, capsy
   _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--out", out, "--npy",
         "--confidence", "--color", "--lr_check"])
   disparity = np.load(out / "left.npy")
-  confidence = io.read_pfm(out / "left_confidence.pfm")
+  confidence = readers.read_pfm(out / "left_confidence.pfm")
   assert confidence.shape == (H, W) and np.all((confidence > 0) & (confidence <= 1))
   assert cv2.imread(str(out / "left_confidence.png")).shape == (H, W, 3)
   lr = cv2.imread(str(out / "left_lr.png"), cv2.IMREAD_UNCHANGED)
@@ -190,13 +190,13 @@ def test_confidence_and_lr_check_outputs_filter_depth_and_points(tmp_path, capsy
   _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--out", tmp_path / "filtered",
         "--confidence", "--min_confidence", threshold, "--lr_check", "--lr_threshold", 2,
         "--focal", 100, "--baseline", 50, "--depth", "--ply"])
-  np.testing.assert_array_equal(io.read_pfm(tmp_path / "filtered/left_confidence.pfm"),
+  np.testing.assert_array_equal(readers.read_pfm(tmp_path / "filtered/left_confidence.pfm"),
                                 confidence)
   lr2 = cv2.imread(str(tmp_path / "filtered/left_lr.png"), cv2.IMREAD_UNCHANGED) == 255
   assert (lr2 >= (lr == 255)).all()  # a looser threshold drops no pixel the 1 px one kept
   kept = (confidence >= threshold) & lr2
   assert 0 < kept.sum() < kept.size
-  depth = io.read_pfm(tmp_path / "filtered/left_depth.pfm")
+  depth = readers.read_pfm(tmp_path / "filtered/left_depth.pfm")
   np.testing.assert_array_equal(np.isfinite(depth), kept)
   np.testing.assert_allclose(depth[kept], 5000.0 / disparity[kept], rtol=1e-5)
   header, vertex = test_geometry.read_ply(tmp_path / "filtered/left.ply")

@@ -1,6 +1,6 @@
 """Bad srh-predict invocations and training configs end as one line, before the model runs.
 
-The cases are benchmarks/fuzz_cli.py's; the model is stubbed there, so these take seconds. Two
+The cases are tests/fuzz_cli.py's; the model is stubbed there, so these take seconds. Two
 subprocesses check what a user sees from the real entry points: one line and exit status 2.
 """
 
@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from benchmarks import fuzz_cli
-from srh_jax.data import io
+from tests import fuzz_cli
+from srh_jax.data import readers
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -56,7 +56,7 @@ def test_images_one_pixel_high_or_wide_are_valid(root):
     assert outcome == "exit_0", (name, message)
     for filename in written:
       assert os.path.isfile(os.path.join(root, "out", filename)), filename
-  np.testing.assert_array_equal(io.read_pfm(os.path.join(root, "out", "h1.pfm")),
+  np.testing.assert_array_equal(readers.read_pfm(os.path.join(root, "out", "h1.pfm")),
                                 np.zeros((1, 97), np.float32))
 
 

@@ -1,4 +1,4 @@
-"""Tests for srh_jax.convert_pytorch.
+"""Tests for srh_jax.checkpoints.pytorch.
 
 A synthetic state_dict with exactly the release's keys and shapes (the reference list) and
 random values is converted; the tree must be SRHNet's, and single layers (conv, transposed
@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from srh_jax import convert_pytorch
+from srh_jax.checkpoints import pytorch
 from srh_jax.models import aggregation
 from srh_jax.models import convgru
 from srh_jax.models import features
@@ -31,7 +31,7 @@ def _random_state_dict(seed=0):
   """numpy state_dict with the release's keys ('module.' prefixed) and shapes."""
   rng = np.random.default_rng(seed)
   state_dict = {}
-  for key, shape in convert_pytorch.reference_shapes().items():
+  for key, shape in pytorch.reference_shapes().items():
     if key.endswith("num_batches_tracked"):
       value = np.array(1000, np.int64)
     elif key.endswith("running_var"):
@@ -45,14 +45,14 @@ def _random_state_dict(seed=0):
 @pytest.fixture(scope="module")
 def converted():
   state_dict = _random_state_dict()
-  variables, dropped = convert_pytorch.convert_state_dict(state_dict)
+  variables, dropped = pytorch.convert_state_dict(state_dict)
   return state_dict, variables, dropped
 
 
 def test_packaged_reference_is_the_shared_one():
   if not SHARED_REFERENCE.is_file():
     pytest.skip(f"{SHARED_REFERENCE} is not beside the repository")
-  packaged = (pathlib.Path(convert_pytorch.__file__).parent / convert_pytorch.REFERENCE)
+  packaged = (pathlib.Path(pytorch.__file__).parent / pytorch.REFERENCE)
   assert packaged.read_text() == SHARED_REFERENCE.read_text()
 
 
@@ -71,7 +71,7 @@ def test_prefix_and_batch_counters_are_optional(converted):
   state_dict, variables, _ = converted
   bare = {k[len("module."):]: v for k, v in state_dict.items()
           if not k.endswith("num_batches_tracked")}
-  again, _ = convert_pytorch.convert_state_dict(bare)
+  again, _ = pytorch.convert_state_dict(bare)
   jax.tree.map(np.testing.assert_array_equal, again, variables)
 
 
@@ -81,8 +81,8 @@ def test_mismatches_are_listed(converted):
   del state_dict["module.feature.layer4.2.conv2.0.weight"]
   state_dict["module.gru_f.extra.weight"] = np.zeros(3, np.float32)
   state_dict["module.feature.lastconv.2.weight"] = np.zeros((32, 128, 3, 3), np.float32)
-  with pytest.raises(convert_pytorch.CheckpointMismatchError) as error:
-    convert_pytorch.convert_state_dict(state_dict)
+  with pytest.raises(pytorch.CheckpointMismatchError) as error:
+    pytorch.convert_state_dict(state_dict)
   message = str(error.value)
   for expected in ("2 missing keys", "gru_f.gru2b.gn.bias", "feature.layer4.2.conv2.0.weight",
                    "1 unknown keys", "gru_f.extra.weight", "1 shape mismatches",

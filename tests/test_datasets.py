@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from srh_jax.data import datasets
-from srh_jax.data import io
+from srh_jax.data import readers
 from srh_jax.data import synthetic
 
 H, W = 8, 12
@@ -24,14 +24,14 @@ def _pfm(path, value, invalid_corner=False):
   disparity = np.full((H, W), value, np.float32)
   if invalid_corner:
     disparity[0, 0] = np.inf
-  io.write_pfm(path, disparity)
+  readers.write_pfm(path, disparity)
 
 
 def _kitti_png(path, value):
   os.makedirs(os.path.dirname(path), exist_ok=True)
   valid = np.ones((H, W), bool)
   valid[0] = False
-  io.write_kitti_disparity(path, np.full((H, W), value), valid)
+  readers.write_kitti_disparity(path, np.full((H, W), value), valid)
 
 
 def _config(name, root, **fields):
@@ -279,7 +279,7 @@ def test_mismatched_sizes_are_reported(tmp_path):
   _image(tmp_path / "left" / "a.png", 1)
   os.makedirs(tmp_path / "right")
   cv2.imwrite(str(tmp_path / "right" / "a.png"), np.zeros((H + 1, W, 3), np.uint8))
-  with pytest.raises(io.FormatError,
+  with pytest.raises(readers.FormatError,
                      match=r"left/a.png is \(8, 12\) but .*right/a.png is \(9, 12\)"):
     datasets.build(_config("folder", tmp_path), "train")[0]
 

@@ -1,4 +1,4 @@
-"""Tests of srh_jax/eval_lib.py: metrics.json and per_image.csv against metrics recomputed here
+"""Tests of srh_jax/evaluation/loop.py: metrics.json and per_image.csv against metrics recomputed here
 from the saved predictions, at full resolution on images that need padding."""
 
 import csv
@@ -12,12 +12,12 @@ import optax
 import pytest
 
 from configs import synthetic as synthetic_config
-from srh_jax import checkpoints
-from srh_jax import eval_lib
-from srh_jax import train_step
+from srh_jax.checkpoints import formats
 from srh_jax.data import datasets
-from srh_jax.data import io
+from srh_jax.data import readers
+from srh_jax.evaluation import loop as eval_loop
 from srh_jax.models import srhnet
+from srh_jax.train import step as train_step
 
 MAX_DISP = 16
 HEIGHT, WIDTH = 250, 260  # padded to 256 x 272 by predict
@@ -46,10 +46,10 @@ def evaluation(tmp_path_factory):
   config.data.synthetic_height, config.data.synthetic_width = HEIGHT, WIDTH
   config.data.synthetic_val_length = 2
   config.eval_split = "val"
-  ckpt = checkpoints.Checkpointer(root / "run" / "checkpoints")
+  ckpt = formats.Checkpointer(root / "run" / "checkpoints")
   ckpt.save(7, state, config, {})
   ckpt.close()
-  summary = eval_lib.evaluate_checkpoint(config, str(root / "run"), str(root / "out"),
+  summary = eval_loop.evaluate_checkpoint(config, str(root / "run"), str(root / "out"),
                                          save_predictions=True, progress=False, reliability=True)
   return config, root / "out", summary
 
@@ -71,7 +71,7 @@ def test_metrics_json_matches_metrics_recomputed_from_saved_predictions(evaluati
   samples = datasets.build(config.data, "val")
   errors, gts, per_image = [], [], []
   for sample in (samples[0], samples[1]):
-    prediction = io.read_pfm(out / "predictions" / f"{sample['name']}.pfm")
+    prediction = readers.read_pfm(out / "predictions" / f"{sample['name']}.pfm")
     assert prediction.shape == (HEIGHT, WIDTH)
     assert os.path.exists(out / "predictions" / f"{sample['name']}.png")
     gt = sample["disparity"]
@@ -99,22 +99,22 @@ def test_metrics_json_matches_metrics_recomputed_from_saved_predictions(evaluati
 
 
 def test_image_indices_are_evenly_spaced_or_all():
-  assert eval_lib.image_indices(10, -1) == list(range(10))
-  assert eval_lib.image_indices(10, 3) == [0, 4, 9]  # round(4.5) = 4 (banker's rounding)
-  assert eval_lib.image_indices(3, 5) == [0, 1, 2]
+  assert eval_loop.image_indices(10, -1) == list(range(10))
+  assert eval_loop.image_indices(10, 3) == [0, 4, 9]  # round(4.5) = 4 (banker's rounding)
+  assert eval_loop.image_indices(3, 5) == [0, 1, 2]
 
 
 def test_unknown_aggregate_names_the_config_field():
   with pytest.raises(ValueError, match="eval_aggregate"):
-    eval_lib.summarize(None, dataset="x", split="val", max_disp=16, aggregate="median")
+    eval_loop.summarize(None, dataset="x", split="val", max_disp=16, aggregate="median")
 
 
 def test_a_variables_checkpoint_scores_as_the_training_checkpoint_it_holds(evaluation):
   # The converted-release form of the same variables: the same metrics, no step.
   config, out, summary = evaluation
-  checkpoints.save_variables(out.parent / "converted", _random_variables(),
+  formats.save_variables(out.parent / "converted", _random_variables(),
                              {"max_disp": 192, "aggregation": "srh"})
-  converted = eval_lib.evaluate_checkpoint(config, str(out.parent / "converted"),
+  converted = eval_loop.evaluate_checkpoint(config, str(out.parent / "converted"),
                                            str(out.parent / "out_converted"), progress=False,
                                            reliability=True)
   assert converted["checkpoint_step"] is None
@@ -124,17 +124,17 @@ def test_a_variables_checkpoint_scores_as_the_training_checkpoint_it_holds(evalu
   config = config.copy_and_resolve_references()
   config.model.aggregation = "cnn3d"
   with pytest.raises(ValueError, match="aggregation 'srh' model but config.model.aggregation"):
-    eval_lib.evaluate_checkpoint(config, str(out.parent / "converted"), str(out.parent / "x"))
+    eval_loop.evaluate_checkpoint(config, str(out.parent / "converted"), str(out.parent / "x"))
 
 
 def test_the_saved_config_is_the_training_run_s(evaluation):
   config, out, _ = evaluation
-  saved = eval_lib.saved_config(str(out.parent / "run"))
+  saved = eval_loop.saved_config(str(out.parent / "run"))
   assert saved.max_disp == MAX_DISP and saved.data.synthetic_width == WIDTH
   assert saved.model.to_dict() == config.model.to_dict()
   os.makedirs(out.parent / "empty", exist_ok=True)
   with pytest.raises(ValueError, match="holds no saved config .*--config="):
-    eval_lib.saved_config(str(out.parent / "empty"))
+    eval_loop.saved_config(str(out.parent / "empty"))
 
 
 def _check_reliability(config, out):
@@ -146,8 +146,8 @@ def _check_reliability(config, out):
     stem = out / "predictions" / sample["name"]
     gt = sample["disparity"]
     mask = sample["valid"] & (gt < MAX_DISP)
-    errors.append(np.abs(io.read_pfm(f"{stem}.pfm").astype(np.float64) - gt)[mask])
-    confidences.append(io.read_pfm(f"{stem}_confidence.pfm")[mask])
+    errors.append(np.abs(readers.read_pfm(f"{stem}.pfm").astype(np.float64) - gt)[mask])
+    confidences.append(readers.read_pfm(f"{stem}_confidence.pfm")[mask])
     agrees.append(cv2.imread(f"{stem}_lr.png", cv2.IMREAD_UNCHANGED)[mask] == 255)
   error, confidence, agree = (np.concatenate(x) for x in (errors, confidences, agrees))
   assert np.all((confidence > 0) & (confidence <= 1))

@@ -4,8 +4,8 @@ import jax
 import numpy as np
 import pytest
 
-from srh_jax import checkpoints
-from srh_jax import export
+from srh_jax.checkpoints import formats
+from srh_jax.export import stablehlo
 from srh_jax import inference
 
 H, W, MAX_DISP = 200, 250, 16
@@ -13,9 +13,9 @@ H, W, MAX_DISP = 200, 250, 16
 
 def test_round_trip(tmp_path, capsys):
   variables = inference.random_variables(0)
-  checkpoints.save_variables(tmp_path / "ckpt", variables, {"max_disp": 192, "aggregation": "srh"})
+  formats.save_variables(tmp_path / "ckpt", variables, {"max_disp": 192, "aggregation": "srh"})
   out = tmp_path / "srhnet.jax"
-  export.main([str(out), "--checkpoint", str(tmp_path / "ckpt"), "--height", str(H), "--width",
+  stablehlo.main([str(out), "--checkpoint", str(tmp_path / "ckpt"), "--height", str(H), "--width",
                str(W), "--max_disp", str(MAX_DISP)])
   assert f"uint8 (B, {H}, {W}, 3) x 2 -> disparity (B, {H}, {W})" in capsys.readouterr().out
 
@@ -36,6 +36,6 @@ def test_round_trip(tmp_path, capsys):
 
 def test_bad_max_disp(capsys):
   with pytest.raises(SystemExit):
-    export.main(["out.jax", "--checkpoint", "none", "--height", "8", "--width", "8",
+    stablehlo.main(["out.jax", "--checkpoint", "none", "--height", "8", "--width", "8",
                  "--max_disp", "18"])
   assert "multiple of 4" in capsys.readouterr().err

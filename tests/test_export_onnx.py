@@ -10,12 +10,12 @@ import os
 import numpy as np
 import pytest
 
-from srh_jax import checkpoints
-from srh_jax import export
-from srh_jax import export_onnx
-from srh_jax import inference
-from srh_jax import pretrained
+from srh_jax.checkpoints import formats
+from srh_jax.checkpoints import pretrained
 from srh_jax.data import synthetic
+from srh_jax.export import onnx as onnx_export
+from srh_jax.export import stablehlo
+from srh_jax import inference
 
 _MISSING = [name for name in ("jax2onnx", "onnx", "onnxruntime")
             if importlib.util.find_spec(name) is None]
@@ -39,7 +39,7 @@ def test_standardize_matches_float64():
   # A bright, low-contrast channel: the float32 mean's rounding is large against the spread.
   image = np.stack([rng.integers(0, 256, (H, W)), rng.integers(250, 256, (H, W)),
                     rng.integers(0, 2, (H, W))], -1).astype(np.uint8)
-  got = np.asarray(export_onnx.standardize(image))
+  got = np.asarray(onnx_export.standardize(image))
   assert got.dtype == np.float32
   np.testing.assert_allclose(got, _float64_standardize(image), rtol=1e-6, atol=1e-6)
 
@@ -76,9 +76,9 @@ def test_onnx_matches_predict(tmp_path, capsys, weights):
     pytest.skip("no shipped weights in this checkout")
   load, pair, bound = CASES[weights]
   variables, model_config = load()
-  checkpoints.save_variables(tmp_path / "ckpt", variables, model_config)
+  formats.save_variables(tmp_path / "ckpt", variables, model_config)
   out = tmp_path / "srhnet.onnx"
-  export.main([str(out), "--format", "onnx", "--checkpoint", str(tmp_path / "ckpt"),
+  stablehlo.main([str(out), "--format", "onnx", "--checkpoint", str(tmp_path / "ckpt"),
                "--height", str(H), "--width", str(W), "--max_disp", str(MAX_DISP)])
   assert f"({H}, {W}, 3) -> disparity ({H}, {W})" in capsys.readouterr().out
   # The disparity sweep stays one loop (unrolled, the file would grow with max_disp).
@@ -95,7 +95,7 @@ def test_onnx_matches_predict(tmp_path, capsys, weights):
   left, right = pair()
   disparity, = session.run(None, {"left": left, "right": right})
   expected = inference.predict(variables, left, right, max_disp=MAX_DISP, regression="streaming",
-                               **checkpoints.model_options(model_config))
+                               **formats.model_options(model_config))
   # The two standardisations differ by float32 rounding only.
   np.testing.assert_allclose(disparity, expected, atol=bound)
   # The comparison tells pairs apart: the swapped pair's disparity is another.
@@ -105,6 +105,6 @@ def test_onnx_matches_predict(tmp_path, capsys, weights):
 
 def test_too_large_for_onnx(capsys):
   with pytest.raises(SystemExit):
-    export.main(["out.onnx", "--format", "onnx", "--checkpoint", "none", "--height", "4000",
+    stablehlo.main(["out.onnx", "--format", "onnx", "--checkpoint", "none", "--height", "4000",
                  "--width", "4000", "--max_disp", "16"])
   assert "--height x --width 4000x4000" in capsys.readouterr().err

@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from srh_jax import geometry
 from srh_jax.data import synthetic
+from srh_jax import geometry
 
 H, W = 200, 250
 

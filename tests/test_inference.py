@@ -8,8 +8,8 @@ import jax
 import numpy as np
 import pytest
 
-from srh_jax import inference
 from srh_jax.data import transforms
+from srh_jax import inference
 from srh_jax.models import regression
 from srh_jax.models import srhnet
 

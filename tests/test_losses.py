@@ -1,9 +1,9 @@
-"""Tests of srh_jax/losses.py against hand-computed values."""
+"""Tests of srh_jax/train/losses.py against hand-computed values."""
 
 import numpy as np
 import pytest
 
-from srh_jax import losses
+from srh_jax.train import losses
 
 
 def test_smooth_l1_matches_the_piecewise_formula():

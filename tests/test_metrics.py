@@ -1,9 +1,9 @@
-"""Tests for srh_jax.metrics against hand-computed values."""
+"""Tests for srh_jax.evaluation.metrics against hand-computed values."""
 
 import numpy as np
 import pytest
 
-from srh_jax import metrics
+from srh_jax.evaluation import metrics
 
 # Errors on the valid pixels: 0, 1.5, 3.5, 40, 4 (the last one > 3 px but < 5% of gt = 100).
 PRED = np.array([[1.0, 2.0, 3.0, 10.0, 96.0, 0.0]])

@@ -23,7 +23,7 @@ def _count(tree):
 
 def _init_key(seed):
   """A key for initialisation: XLA:CPU compiles the model's initialisers several times faster
-  from RngBitGenerator keys than from threefry ones (as srh_jax/train_lib.py does)."""
+  from RngBitGenerator keys than from threefry ones (as srh_jax/train/loop.py does)."""
   return jax.random.key(seed, impl="rbg")
 
 

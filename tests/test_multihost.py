@@ -24,12 +24,12 @@ import ml_collections
 import numpy as np
 import pytest
 
-from srh_jax import checkpoints
-from srh_jax import run_log
-from srh_jax import sharding
+from srh_jax.checkpoints import formats
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
+from srh_jax.train import run_log
+from srh_jax.train import sharding
 import tiny_training
 
 NUM_STEPS = 3
@@ -49,7 +49,7 @@ def test_each_process_loads_its_rows_of_the_one_process_batches():
         augment=transforms.default_augment_config(), max_disp=16, shard_options=shard_options)
     return [next(iterator) for _ in range(count)]
   one = batches(2, None)
-  # What train_lib's ShardByJaxProcess is in process p of 2.
+  # What train.loop's ShardByJaxProcess is in process p of 2.
   per_process = [batches(1, grain.sharding.ShardOptions(p, 2, drop_remainder=True))
                  for p in range(2)]
   for step, batch in enumerate(one):
@@ -82,7 +82,7 @@ def test_distributed_fields_are_checked_naming_the_field(fields, match):
 
 
 def test_checkpoint_of_two_processes_refuses_a_one_process_resume(tmp_path, monkeypatch):
-  ckpt = checkpoints.Checkpointer(str(tmp_path))
+  ckpt = formats.Checkpointer(str(tmp_path))
   # As if a second process had passed its own data state to the same save.
   monkeypatch.setattr(sharding, "gather_bytes", lambda data: [data, data])
   state = {"w": np.zeros(3, np.float32)}
@@ -137,7 +137,7 @@ def _records(workdir):
 
 
 def _params(workdir):
-  return checkpoints.load_variables(workdir)[0]["params"]
+  return formats.load_variables(workdir)[0]["params"]
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from srh_jax.kernels import onednn
 from srh_jax.models import aggregation
 from srh_jax.models import cost
 from srh_jax.models import srhnet
 from srh_jax.ops import conv
+from srh_jax.ops import onednn
 
 _REASON = onednn.unavailable_reason()
 if _REASON and os.environ.get("SRH_REQUIRE_ONEDNN"):

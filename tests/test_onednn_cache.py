@@ -1,4 +1,4 @@
-"""The oneDNN library cache trusts only what this user built (srh_jax/kernels/onednn.py).
+"""The oneDNN library cache trusts only what this user built (srh_jax/ops/onednn.py).
 
 The compiler command is replaced by one that writes a known file (no oneDNN compile here); the
 symbol check loads a real shared library compiled from C without the handlers.
@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from srh_jax.kernels import onednn
+from srh_jax.ops import onednn
 
 BUILT = b"\x7fELF built by the stub"
 

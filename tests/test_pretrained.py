@@ -1,4 +1,4 @@
-"""Tests of srh_jax.pretrained: the weights file format and the shipped weights' layout."""
+"""Tests of srh_jax.checkpoints.pretrained: the weights file format and the shipped weights' layout."""
 
 import json
 import zipfile
@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from srh_jax import checkpoints
-from srh_jax import pretrained
+from srh_jax.checkpoints import formats
+from srh_jax.checkpoints import pretrained
 from srh_jax.models import srhnet
 
 
@@ -29,8 +29,8 @@ def test_round_trip(tmp_path):
   assert model_config == {"max_disp": 64, "aggregation": "srh"}
   assert pretrained.info(path) == {"step": 7}
   jax.tree.map(np.testing.assert_array_equal, loaded, variables)
-  # checkpoints.load_variables reads the same file.
-  again, again_config = checkpoints.load_variables(path)
+  # formats.load_variables reads the same file.
+  again, again_config = formats.load_variables(path)
   jax.tree.map(np.testing.assert_array_equal, again, variables)
   assert again_config == model_config
   assert not list(tmp_path.glob("*.partial"))

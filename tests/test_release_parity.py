@@ -2,7 +2,7 @@
 
 tests/release_torch.py is the released network in PyTorch, written from SPEC with the
 release's state_dict keys. It is loaded strictly with a random state_dict (BatchNorm
-statistics and affines random too), which `convert_pytorch.convert_state_dict` converts;
+statistics and affines random too), which `pytorch.convert_state_dict` converts;
 then both networks run on the same inputs, at the smallest sizes the model takes:
 - evaluation, through `srh_jax.predict` at 256x304 (no padding needed);
 - `srh_jax.predict` at 250x301 against the release's test-time recipe: float64 numpy
@@ -22,11 +22,11 @@ torch = pytest.importorskip("torch")
 
 # pylint: disable=wrong-import-position
 import jax
-import release_torch
 
 import srh_jax
 from configs import default
-from srh_jax import convert_pytorch
+from srh_jax.checkpoints import pytorch
+from srh_jax.checkpoints import release_torch
 from srh_jax.models import srhnet
 
 MAX_DISP = 32
@@ -43,13 +43,13 @@ def release():
   model = release_torch.ReleaseSRHNet(MAX_DISP)
   state_dict = release_torch.random_state_dict(model, seed=0)
   model.load_state_dict(state_dict, strict=True)
-  variables, _ = convert_pytorch.convert_state_dict(state_dict)
+  variables, _ = pytorch.convert_state_dict(state_dict)
   return model, state_dict, variables
 
 
 def test_release_module_has_the_release_keys(release):
   model = release[0]
-  expected = convert_pytorch.reference_shapes()
+  expected = pytorch.reference_shapes()
   assert {k: tuple(v.shape) for k, v in model.state_dict().items()} == expected
 
 

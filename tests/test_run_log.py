@@ -1,4 +1,4 @@
-"""Tests for srh_jax/run_log.py: strict JSON out, torn lines tolerated, atomic rewrites."""
+"""Tests for srh_jax/train/run_log.py: strict JSON out, torn lines tolerated, atomic rewrites."""
 
 import json
 import logging
@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from srh_jax import run_log
+from srh_jax.train import run_log
 
 
 def _strict(line):

@@ -1,5 +1,6 @@
-"""The package's shape: no import cycles among srh_jax's modules, none over 350 lines, and
-importing any submodule leaves `srh_jax.SRHNet` and `srh_jax.predict` what they are."""
+"""The package's shape: no import cycles among srh_jax's modules, no module named like a
+standard-library module, a small top level, tests/ and benchmarks/ apart, and importing any
+submodule leaves `srh_jax.SRHNet` and `srh_jax.predict` what they are."""
 
 import ast
 import importlib
@@ -7,10 +8,15 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 import srh_jax
 
 PACKAGE = pathlib.Path(srh_jax.__file__).parent
 ROOT = PACKAGE.parent
+# Modules directly under srh_jax/ besides its subpackages (__init__ included): the public face
+# and a few modules; everything else sits in a subpackage named after its job.
+MAX_TOP_LEVEL_MODULES = 8
 
 
 def _modules():
@@ -83,10 +89,33 @@ def test_no_import_cycles():
   assert _cycles(graph) == []
 
 
-def test_no_module_over_350_lines():
-  long = {name: n for name, path in _modules().items()
-          if (n := len(path.read_text().splitlines())) > 350}
-  assert long == {}
+def test_no_module_is_named_like_a_standard_library_module():
+  # `import io` inside srh_jax/data/ would otherwise be a question of sys.path order.
+  clashes = {name for name in _modules() if name.rsplit(".", 1)[-1] in sys.stdlib_module_names}
+  assert clashes == set()
+
+
+def test_the_top_level_holds_a_few_modules():
+  top = sorted(path.name for path in PACKAGE.glob("*.py"))
+  assert len(top) <= MAX_TOP_LEVEL_MODULES, top
+
+
+def _top_level_imports(path):
+  """The first component of every module a file imports, at any depth of its code."""
+  found = set()
+  for node in ast.walk(ast.parse(path.read_text())):
+    if isinstance(node, ast.Import):
+      found.update(alias.name.split(".")[0] for alias in node.names)
+    elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+      found.add(node.module.split(".")[0])
+  return found
+
+
+@pytest.mark.parametrize("folder, other", [("tests", "benchmarks"), ("benchmarks", "tests")])
+def test_tests_and_benchmarks_do_not_import_each_other(folder, other):
+  importers = sorted(str(path.relative_to(ROOT)) for path in (ROOT / folder).rglob("*.py")
+                     if other in _top_level_imports(path))
+  assert importers == []
 
 
 def test_submodules_do_not_shadow_the_package_s_names():

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from srh_jax.data import layouts
 from srh_jax.data import synthetic
-from srh_jax.data import textures
+from srh_jax.data.synthetic import layouts
+from srh_jax.data.synthetic import textures
 
 
 def _warp_right_to_left(right, disparity):

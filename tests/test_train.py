@@ -1,7 +1,7 @@
-"""End-to-end tests of srh_jax/train_lib.py on tests/tiny_training.py's config (256x256, batch 1,
+"""End-to-end tests of srh_jax/train/loop.py on tests/tiny_training.py's config (256x256, batch 1,
 D = 16).
 
-The compiled train step is shared by every run of this module (train_lib builds it once per
+The compiled train step is shared by every run of this module (train.loop builds it once per
 setup) and, through the session's persistent compilation cache, with tests/test_train_faults.py,
 so the cost is one compilation plus a handful of steps.
 """
@@ -17,14 +17,14 @@ import jax
 import numpy as np
 import pytest
 
-from srh_jax import checkpoints
-from srh_jax import inference
-from srh_jax import train_lib
-from srh_jax import train_step
+from srh_jax.checkpoints import formats
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
+from srh_jax import inference
 from srh_jax.models import srhnet
+from srh_jax.train import loop as train_loop
+from srh_jax.train import step as train_step
 import tiny_training
 
 NUM_STEPS = 4
@@ -54,7 +54,7 @@ def reference_run(tmp_path_factory):
   """An uninterrupted run of NUM_STEPS steps over two synthetic pairs (two distinct batches)."""
   workdir = str(tmp_path_factory.mktemp("reference"))
   config = _tiny_config(num_samples=2)
-  state = train_lib.train_and_evaluate(config, workdir)
+  state = train_loop.train_and_evaluate(config, workdir)
   return config, workdir, state
 
 
@@ -88,19 +88,19 @@ def test_interrupted_and_resumed_run_continues_exactly(reference_run, tmp_path, 
                   os.path.join(tmp_path, "checkpoints", "2"))
 
   # SIGINT arrives while step 3 is prepared: the run finishes step 3, saves it and stops.
-  place = train_lib.sharding.shard_batch
+  place = train_loop.sharding.shard_batch
   def interrupt_once(batch, mesh):
-    monkeypatch.setattr(train_lib.sharding, "shard_batch", place)
+    monkeypatch.setattr(train_loop.sharding, "shard_batch", place)
     os.kill(os.getpid(), signal.SIGINT)
     return place(batch, mesh)
-  monkeypatch.setattr(train_lib.sharding, "shard_batch", interrupt_once)
-  with pytest.raises(train_lib.Interrupted) as stopped:
-    train_lib.train_and_evaluate(config, str(tmp_path))
+  monkeypatch.setattr(train_loop.sharding, "shard_batch", interrupt_once)
+  with pytest.raises(train_loop.Interrupted) as stopped:
+    train_loop.train_and_evaluate(config, str(tmp_path))
   assert stopped.value.signum == signal.SIGINT and stopped.value.exit_code == 130
   assert stopped.value.step == 3 and int(stopped.value.state.step) == 3
-  assert checkpoints.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 3
+  assert formats.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 3
 
-  state = train_lib.train_and_evaluate(config, str(tmp_path))
+  state = train_loop.train_and_evaluate(config, str(tmp_path))
   assert int(state.step) == NUM_STEPS
   resumed = _records(tmp_path)
   assert [r["step"] for r in resumed] == [3, 4]
@@ -115,31 +115,31 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(reference_run, tmp_
                   os.path.join(tmp_path, "checkpoints", "4"))
   config = config.copy_and_resolve_references()
   config.num_train_steps = NUM_STEPS + 1
-  place = train_lib.sharding.shard_batch
+  place = train_loop.sharding.shard_batch
   corrupt = lambda batch, mesh: place({**batch, "left": batch["left"] * np.nan}, mesh)
-  monkeypatch.setattr(train_lib.sharding, "shard_batch", corrupt)
+  monkeypatch.setattr(train_loop.sharding, "shard_batch", corrupt)
   with pytest.raises(FloatingPointError, match=r"step 5.*step 4"):
-    train_lib.train_and_evaluate(config, str(tmp_path))
-  assert checkpoints.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 4
+    train_loop.train_and_evaluate(config, str(tmp_path))
+  assert formats.Checkpointer(os.path.join(tmp_path, "checkpoints")).latest_step() == 4
 
 
 def test_init_checkpoint_loads_the_variables_of_another_run(reference_run, tmp_path):
   _, reference_dir, final = reference_run
-  mesh = train_lib.sharding.make_mesh()
+  mesh = train_loop.sharding.make_mesh()
   fresh = final.replace(params=jax.tree.map(np.zeros_like, final.params), step=np.int32(0))
-  state = train_lib._init_from_checkpoint(fresh, reference_dir, mesh)  # latest: step 4
+  state = train_loop._init_from_checkpoint(fresh, reference_dir, mesh)  # latest: step 4
   for a, b in zip(jax.tree.leaves((state.params, state.batch_stats)),
                   jax.tree.leaves((final.params, final.batch_stats))):
     np.testing.assert_array_equal(a, b)
   assert int(state.step) == 0
   other = fresh.replace(params={"other_model": fresh.params})
   with pytest.raises(ValueError, match="init_checkpoint"):
-    train_lib._init_from_checkpoint(other, reference_dir, mesh)
+    train_loop._init_from_checkpoint(other, reference_dir, mesh)
   # Converted release weights (a variables checkpoint) serve the same way.
-  checkpoints.save_variables(tmp_path / "converted",
+  formats.save_variables(tmp_path / "converted",
                              {"params": final.params, "batch_stats": final.batch_stats},
                              {"max_disp": 16, "aggregation": "srh"})
-  state = train_lib._init_from_checkpoint(fresh, str(tmp_path / "converted"), mesh)
+  state = train_loop._init_from_checkpoint(fresh, str(tmp_path / "converted"), mesh)
   for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(final.params)):
     np.testing.assert_array_equal(a, b)
 
@@ -148,7 +148,7 @@ def test_a_missing_init_checkpoint_is_named_before_any_model_work(tmp_path):
   config = _tiny_config(num_samples=1)
   config.init_checkpoint = str(tmp_path / "nowhere")
   with pytest.raises(FileNotFoundError, match="config.init_checkpoint = .*nowhere.* does not"):
-    train_lib.check_config(config)
+    train_loop.check_config(config)
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -165,32 +165,32 @@ def test_bad_config_names_the_field(field, value, match):
   config = _tiny_config(num_samples=1)
   config[field] = value
   with pytest.raises(ValueError, match=match):
-    train_lib.check_config(config)
+    train_loop.check_config(config)
 
 
 def test_bad_model_section_names_the_field():
   config = _tiny_config(num_samples=1)
   config.model.dtype = "float16"
   with pytest.raises(ValueError, match="config.model.dtype must be one of"):
-    train_lib.check_config(config)
+    train_loop.check_config(config)
   config = _tiny_config(num_samples=1)
   config.eval_max_disp = 18
   with pytest.raises(ValueError, match="config.eval_max_disp must be a positive multiple of 4"):
-    train_lib.check_config(config)
+    train_loop.check_config(config)
   config = _tiny_config(num_samples=1)
   config.model.regression = "window"
   with pytest.raises(ValueError, match="config.model.regression = 'window' is for evaluation"):
-    train_lib.check_config(config)
+    train_loop.check_config(config)
   config = _tiny_config(num_samples=1)
   with config.unlocked():
     config.model.max_disp = 64
   with pytest.raises(ValueError, match=r"config.model has unknown fields \['max_disp'\]"):
-    train_lib.check_config(config)
+    train_loop.check_config(config)
 
 
 def test_programs_are_rebuilt_for_any_field_but_the_loop_s():
   # jax.jit compiles lazily: building Programs compiles nothing.
-  mesh = train_lib.sharding.make_mesh()
+  mesh = train_loop.sharding.make_mesh()
   config = _tiny_config(num_samples=1)
   programs = train_step.make_programs(config, 10, mesh)
   loop = config.copy_and_resolve_references()
@@ -211,7 +211,7 @@ def test_missing_dataset_root_names_the_config_field(tmp_path):
   config.data.root = str(tmp_path / "nowhere")
   config.extra_eval_splits = ()  # val_ood is synthetic data's only
   with pytest.raises(FileNotFoundError, match="data.root"):
-    train_lib.train_and_evaluate(config, str(tmp_path / "work"))
+    train_loop.train_and_evaluate(config, str(tmp_path / "work"))
 
 
 def test_learning_rate_drops_at_the_configured_epoch():
@@ -258,9 +258,11 @@ def test_distribution_loss_adds_its_weighted_kl_to_the_release_loss():
 _TWO_DEVICE_SCRIPT = """
 import jax
 import numpy as np
-from srh_jax import inference, sharding, train_step
 from srh_jax.data import pipeline, synthetic, transforms
+from srh_jax import inference
 from srh_jax.models import srhnet
+from srh_jax.train import sharding
+from srh_jax.train import step as train_step
 
 assert len(jax.devices()) == 2, jax.devices()
 model = srhnet.SRHNet(max_disp=16)

@@ -17,8 +17,8 @@ import numpy as np
 import optax
 import pytest
 
-from srh_jax import checkpoints
-from srh_jax import train_lib
+from srh_jax.checkpoints import formats
+from srh_jax.train import loop as train_loop
 import tiny_training
 
 
@@ -34,7 +34,7 @@ def _strict_records(workdir):
 
 
 def _latest_step(workdir):
-  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"))
+  ckpt = formats.Checkpointer(os.path.join(workdir, "checkpoints"))
   try:
     return ckpt.latest_step()
   finally:
@@ -59,25 +59,25 @@ def _with_exploded_moments(restore):
 def test_diverging_update_keeps_a_finite_checkpoint_and_a_torn_log_resumes(tmp_path, caplog,
                                                                             monkeypatch):
   workdir = str(tmp_path)
-  train_lib.train_and_evaluate(_config(1), workdir)
+  train_loop.train_and_evaluate(_config(1), workdir)
   # Resumed with moments that explode: the update of step 2, learning_rate * mu / (1 - b1^2)
   # / (sqrt(nu) + eps), overflows the parameters (to -inf) while the loss and gradient
   # computed before it are finite (the same compiled step; the checkpoint on disk is left
   # alone): step 2 must not be saved.
-  monkeypatch.setattr(checkpoints.Checkpointer, "restore",
-                      _with_exploded_moments(checkpoints.Checkpointer.restore))
+  monkeypatch.setattr(formats.Checkpointer, "restore",
+                      _with_exploded_moments(formats.Checkpointer.restore))
   with pytest.raises(FloatingPointError, match=r"non-finite parameters or BatchNorm statistics "
                      r"after the update at step 2; stopping without saving: .*\(step 1\) is kept"):
-    train_lib.train_and_evaluate(_config(3), workdir)
+    train_loop.train_and_evaluate(_config(3), workdir)
   monkeypatch.undo()
   assert _latest_step(workdir) == 1
-  assert _all_finite(checkpoints.load_variables(workdir)[0])
+  assert _all_finite(formats.load_variables(workdir)[0])
 
   # A crash during an append leaves a torn last line; the resumed run drops it and says so.
   with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
     f.write('{"step": 2, "loss": 0.')
   with caplog.at_level(logging.WARNING):
-    state = train_lib.train_and_evaluate(_config(2), workdir)
+    state = train_loop.train_and_evaluate(_config(2), workdir)
   assert "metrics.jsonl:2: dropped a torn last line" in caplog.text
   assert int(state.step) == 2 and _all_finite((state.params, state.batch_stats))
   records = _strict_records(workdir)
@@ -136,7 +136,7 @@ def test_sigterm_exits_143_after_saving_and_sigkill_during_a_save_resumes(tmp_pa
 
   # The newest complete checkpoint is the one a resumed run starts from.
   newest = max(complete)
-  state = train_lib.train_and_evaluate(_config(newest + 1), workdir)
+  state = train_loop.train_and_evaluate(_config(newest + 1), workdir)
   assert int(state.step) == newest + 1 and _all_finite((state.params, state.batch_stats))
   assert [r["step"] for r in _strict_records(workdir)] == list(range(1, newest + 2))
 
@@ -148,5 +148,5 @@ def test_sigterm_exits_143_after_saving_and_sigkill_during_a_save_resumes(tmp_pa
 ])
 def test_bad_config_fields_are_named_before_anything_runs(tmp_path, key, value, match):
   with pytest.raises(ValueError, match=match):
-    train_lib.train_and_evaluate(_config(1, **{key: value}), str(tmp_path))
+    train_loop.train_and_evaluate(_config(1, **{key: value}), str(tmp_path))
   assert not os.listdir(tmp_path)  # refused before the workdir was touched

@@ -64,7 +64,7 @@ import ml_collections
 import numpy as np
 
 from srh_jax.data import folders
-from srh_jax.data import io
+from srh_jax.data import readers
 from srh_jax.data import synthetic
 from srh_jax.data import transforms
 
@@ -105,16 +105,16 @@ def default_data_config():
 
 def load_entry(entry):
   """Reads the files of one entry into a sample dict (keys: see the module docstring)."""
-  left, right = io.read_image(entry.left), io.read_image(entry.right)
+  left, right = readers.read_image(entry.left), readers.read_image(entry.right)
   if left.shape != right.shape:
-    raise io.FormatError(f"{entry.left} is {left.shape[:2]} but {entry.right} is {right.shape[:2]}")
+    raise readers.FormatError(f"{entry.left} is {left.shape[:2]} but {entry.right} is {right.shape[:2]}")
   shape = left.shape[:2]
   if entry.disparity is None:
     disparity, valid = np.zeros(shape, np.float32), np.zeros(shape, bool)
   else:
-    disparity, valid = io.read_disparity(entry.disparity)
+    disparity, valid = readers.read_disparity(entry.disparity)
     if disparity.shape != shape:
-      raise io.FormatError(
+      raise readers.FormatError(
           f"{entry.disparity} is {disparity.shape} but the image {entry.left} is {shape}")
   sample = {
       "left": left,
@@ -125,18 +125,18 @@ def load_entry(entry):
   }
   if entry.nocc is not None:
     if entry.nocc_kind == "kitti_noc":
-      _, nocc = io.read_kitti_disparity(entry.nocc)
+      _, nocc = readers.read_kitti_disparity(entry.nocc)
     elif entry.nocc_kind == "mask0nocc":
-      nocc = io.read_mask(entry.nocc) == 255
+      nocc = readers.read_mask(entry.nocc) == 255
     elif entry.nocc_kind == "occlusion_map":
-      nocc = io.read_mask(entry.nocc) == 0
+      nocc = readers.read_mask(entry.nocc) == 0
     else:
       raise ValueError(f"Entry {entry.name}: unknown nocc_kind {entry.nocc_kind!r}")
     if nocc.shape != shape:
-      raise io.FormatError(f"{entry.nocc} is {nocc.shape} but the image {entry.left} is {shape}")
+      raise readers.FormatError(f"{entry.nocc} is {nocc.shape} but the image {entry.left} is {shape}")
     sample["nocc"] = nocc
   if entry.calib is not None:
-    calib = io.read_calib(entry.calib)
+    calib = readers.read_calib(entry.calib)
     sample.update({k: calib[k] for k in ("ndisp", "focal_length", "baseline", "doffs")})
   return sample
 

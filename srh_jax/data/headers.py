@@ -10,7 +10,7 @@ Example:
   channels, height, width, little_endian, offset = headers.pfm(path, data)
 """
 
-import io as stdlib_io  # BytesIO; not srh_jax.data.io
+import io
 import math
 import re
 import tokenize
@@ -162,7 +162,7 @@ def npy(path, data):
   Returns:
     (shape, fortran_order, dtype, data_offset).
   """
-  stream = stdlib_io.BytesIO(data)
+  stream = io.BytesIO(data)
   try:
     version = np.lib.format.read_magic(stream)
     read_header = {(1, 0): np.lib.format.read_array_header_1_0,

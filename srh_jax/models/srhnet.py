@@ -68,7 +68,7 @@ class SRHNet(nn.Module):
     or the jnp type); regression runs in float32.
   conv_backend: "auto", "xla" or "onednn": where the 2-D convolutions and their gradients
     run (`srh_jax.ops.conv.conv_backend`); "auto" takes oneDNN on a single CPU device where its
-    library builds (`srh_jax.kernels.onednn`), XLA elsewhere. The same function either way.
+    library builds (`srh_jax.ops.onednn`), XLA elsewhere. The same function either way.
   batch_norm: the BatchNorm statistics of evaluation: "running" (the release: the running
     averages) or "per_image" (each image's own, as training at batch 1 computes them: the
     right choice for weights trained at batch 1; `features.STATISTICS`). Training always

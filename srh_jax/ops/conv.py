@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from srh_jax.kernels import onednn
+from srh_jax.ops import onednn
 
 
 def _channels_last(nd):

@@ -1,4 +1,4 @@
-"""Seeded mutation fuzzing of srh_jax.data.io (the corpus: benchmarks/fuzz_readers.py).
+"""Seeded mutation fuzzing of srh_jax.data.readers (the corpus: tests/fuzz_readers.py).
 
 Every mutated file must read to its original's result or raise io.FormatError naming the file.
 """
@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from benchmarks import fuzz_readers
-from srh_jax.data import io
+from tests import fuzz_readers
+from srh_jax.data import readers
 
 
 @pytest.fixture(scope="module")
@@ -26,25 +26,25 @@ def test_originals_read_to_their_contents(tmp_path, files):
   """The oracle is the originals' reads, so check those against their sources first."""
   d = fuzz_readers.DISPARITY
   for order in ("le", "be"):
-    np.testing.assert_array_equal(io.read_pfm(_write(tmp_path, files[f"c1_{order}.pfm"])), d)
-    np.testing.assert_array_equal(io.read_pfm(_write(tmp_path, files[f"c3_{order}.pfm"])),
+    np.testing.assert_array_equal(readers.read_pfm(_write(tmp_path, files[f"c1_{order}.pfm"])), d)
+    np.testing.assert_array_equal(readers.read_pfm(_write(tmp_path, files[f"c3_{order}.pfm"])),
                                   np.stack([d, d + 1, -d], -1))
-  disparity, valid = io.read_disparity(_write(tmp_path, files["disparity.npy"]))
+  disparity, valid = readers.read_disparity(_write(tmp_path, files["disparity.npy"]))
   np.testing.assert_array_equal(valid, np.isfinite(d))
   np.testing.assert_array_equal(disparity, np.where(np.isfinite(d), d, 0))
-  calib = io.read_calib(_write(tmp_path, files["calib.txt"]))
+  calib = readers.read_calib(_write(tmp_path, files["calib.txt"]))
   assert [calib[k] for k in fuzz_readers.CALIB_FIELDS] == [700.0, 100.5, 10.0, 64]
   # Images: against OpenCV's decoding of the same bytes (a second decoder, no checks).
   def cv2_decode(name):
     return cv2.imdecode(np.frombuffer(files[name].data, np.uint8), cv2.IMREAD_UNCHANGED)
   raw = cv2_decode("kitti.png")
-  disparity, valid = io.read_kitti_disparity(_write(tmp_path, files["kitti.png"]))
+  disparity, valid = readers.read_kitti_disparity(_write(tmp_path, files["kitti.png"]))
   np.testing.assert_array_equal(disparity * 256, raw)
   np.testing.assert_array_equal(valid, raw > 0)
-  np.testing.assert_array_equal(io.read_mask(_write(tmp_path, files["mask.png"])),
+  np.testing.assert_array_equal(readers.read_mask(_write(tmp_path, files["mask.png"])),
                                 cv2_decode("mask.png"))
   for name in ("colour.png", "colour.jpg"):
-    np.testing.assert_array_equal(io.read_image(_write(tmp_path, files[name])),
+    np.testing.assert_array_equal(readers.read_image(_write(tmp_path, files[name])),
                                   cv2_decode(name)[..., ::-1])
 
 
@@ -61,10 +61,10 @@ def test_mutated_files_read_the_same_or_raise_a_named_error():
 def test_outcome_classifies(tmp_path):
   """The classifier itself: each kind of faulty reader lands in its own count."""
   def named(path):
-    raise io.FormatError(f"{path}: bad")
+    raise readers.FormatError(f"{path}: bad")
 
   def anonymous(path):
-    raise io.FormatError("bad")
+    raise readers.FormatError("bad")
 
   def other(path):
     raise KeyError(path)

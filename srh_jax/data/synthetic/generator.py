@@ -32,9 +32,9 @@ Example:
 import cv2
 import numpy as np
 
-from srh_jax.data import layouts
-from srh_jax.data import photometry
-from srh_jax.data import textures
+from srh_jax.data.synthetic import layouts
+from srh_jax.data.synthetic import photometry
+from srh_jax.data.synthetic import textures
 
 # Style names; each has its texture sources (textures.STYLES) and layout (layouts.LAYOUTS).
 STYLES = tuple(textures.STYLES)

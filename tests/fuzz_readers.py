@@ -1,4 +1,4 @@
-"""Mutation fuzzing of the data readers (`srh_jax.data.io`).
+"""Mutation fuzzing of the data readers (`srh_jax.data.readers`).
 
 Small valid files of every format the readers take (PFM in both byte orders and channel counts,
 KITTI 16-bit PNG, colour PNG and JPEG images, a mask PNG, calib.txt, .npy) are mutated: cut short,
@@ -15,7 +15,7 @@ which makes another valid file.
 Prints the counts: same result / clean named errors / other exceptions / silently wrong results.
 
 Run:
-  .venv/bin/python -m benchmarks.fuzz_readers --cases=1343 --seed=0
+  .venv/bin/python -m tests.fuzz_readers --cases=1343 --seed=0
 """
 
 import dataclasses
@@ -29,7 +29,7 @@ from absl import flags
 import cv2
 import numpy as np
 
-from srh_jax.data import io
+from srh_jax.data import readers
 
 _CASES = flags.DEFINE_integer("cases", 1343, "Number of mutated files.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the mutations.")
@@ -88,7 +88,7 @@ def _npy(array):
 
 
 def _read_calib(path):
-  calib = io.read_calib(path)
+  calib = readers.read_calib(path)
   return tuple(calib[k] for k in CALIB_FIELDS)
 
 
@@ -103,16 +103,16 @@ def originals():
     for big_endian in (False, True):
       head, body = _pfm(array, big_endian)
       files.append(Original(f"c{channels}_{'be' if big_endian else 'le'}.pfm", head + body,
-                            io.read_pfm, (0, len(head))))
-  for name, read, array in (("kitti.png", io.read_kitti_disparity, kitti),
-                            ("colour.png", io.read_image, colour),
-                            ("mask.png", io.read_mask, np.where(colour[..., 0] > 127, 255, 0)
+                            readers.read_pfm, (0, len(head))))
+  for name, read, array in (("kitti.png", readers.read_kitti_disparity, kitti),
+                            ("colour.png", readers.read_image, colour),
+                            ("mask.png", readers.read_mask, np.where(colour[..., 0] > 127, 255, 0)
                              .astype(np.uint8))):
     data = _png(array)
     files.append(Original(name, data, read, (8, len(data))))
-  files.append(Original("colour.jpg", cv2.imencode(".jpg", colour)[1].tobytes(), io.read_image))
+  files.append(Original("colour.jpg", cv2.imencode(".jpg", colour)[1].tobytes(), readers.read_image))
   head, body = _npy(DISPARITY)
-  files.append(Original("disparity.npy", head + body, io.read_disparity, (0, len(head)),
+  files.append(Original("disparity.npy", head + body, readers.read_disparity, (0, len(head)),
                         keep=(head.index(b"<f4"),)))
   files.append(Original("calib.txt", _CALIB.encode(), _read_calib))
   return files
@@ -256,7 +256,7 @@ def outcome(case, directory):
     f.write(case.data)
   try:
     result = case.read(path)
-  except io.FormatError as e:
+  except readers.FormatError as e:
     if path in str(e):
       return "named_error", str(e)
     return "other_exception", f"FormatError without the path: {e}"

@@ -22,7 +22,7 @@ import dataclasses
 
 import numpy as np
 
-from srh_jax.data import shapes
+from srh_jax.data.synthetic import shapes
 
 # Bound on |dD/dx| of every field: keeps x - D(x, y) strictly increasing (slope >= 0.5).
 MAX_DX = 0.5

@@ -9,7 +9,7 @@ The file runs wherever onnxruntime does, without JAX or this codebase:
 
 The graph does what `srh_jax.predict` does (standardise, pad, run, crop back) at one fixed
 image size and max_disp, with XLA's convolutions; the disparity sweep stays one ONNX `Loop`,
-so the file does not grow with max_disp. `srh_jax.export.onnx_model` builds the function and
+so the file does not grow with max_disp. `srh_jax.export.stablehlo.onnx_model` builds the function and
 this module converts it with jax2onnx (imported only when converting).
 """
 

@@ -1,13 +1,13 @@
-"""Training of SRH-Net: `train_and_evaluate(config, workdir)` around srh_jax/train_step.py.
+"""Training of SRH-Net: `train_and_evaluate(config, workdir)` around srh_jax/train/step.py.
 
   python train.py --config=configs/synthetic.py --workdir=/tmp/srh_synthetic
 
-The batch is sharded over a mesh of all devices and the state replicated (srh_jax/sharding.py),
+The batch is sharded over a mesh of all devices and the state replicated (srh_jax/train/sharding.py),
 so BatchNorm statistics and gradients span the global batch. The workdir receives:
   checkpoints/       orbax checkpoints (train state, config, data iterator state); a run started
                      on a workdir that has one resumes from the latest, exactly.
   metrics.jsonl      one strict JSON object per logged step (means over the steps since the last
-                     log; non-finite values as null), appended; see srh_jax/run_log.py.
+                     log; non-finite values as null), appended; see srh_jax/train/run_log.py.
   eval_metrics.jsonl one JSON object per evaluation.
   tensorboard/       event files: training scalars, evaluation scalars, disparity and error images.
 SIGINT or SIGTERM saves a checkpoint after the current step and raises `Interrupted` (train.py
@@ -18,7 +18,7 @@ checkpoint is written only when the state in it is finite.
 With config.distributed (one process per host, or several on one machine; the command lines are
 in the README) every process runs this function: each loads its own rows of every global batch
 (the rows process p would load are those one process would put at p, p + P, p + 2P, ... of a
-batch of the same global size; see srh_jax/sharding.py), all of them write each checkpoint
+batch of the same global size; see srh_jax/train/sharding.py), all of them write each checkpoint
 together into the shared workdir, and process 0 (the chief) alone writes metrics.jsonl,
 eval_metrics.jsonl and TensorBoard. A signal to any process stops all of them at the same step.
 """
@@ -36,21 +36,21 @@ import numpy as np
 import tensorboardX
 import tqdm
 
-from srh_jax import checkpoints
-from srh_jax import eval_lib
-from srh_jax import host_memory
-from srh_jax import run_log
-from srh_jax import sharding
-from srh_jax import train_step
+from srh_jax.checkpoints import formats
 from srh_jax.data import datasets
 from srh_jax.data import pipeline
+from srh_jax.evaluation import loop as eval_loop
+from srh_jax.train import host_memory
+from srh_jax.train import run_log
+from srh_jax.train import sharding
+from srh_jax.train import step as train_step
 
 NUM_HEADS = {"srh": 2, "stacked_gru": 1, "cnn3d": 3}
 
 
 def check_config(config):
   """Raises ValueError, naming the config field, for settings the training cannot run with."""
-  eval_lib.check_model_config(config)
+  eval_loop.check_model_config(config)
   heads = NUM_HEADS[config.model.aggregation]
   if len(config.loss_weights) != heads:
     raise ValueError(f"config.loss_weights = {tuple(config.loss_weights)} has "
@@ -96,8 +96,8 @@ def check_config(config):
   if config.init_checkpoint and not os.path.exists(os.path.expanduser(config.init_checkpoint)):
     raise FileNotFoundError(f"config.init_checkpoint = {config.init_checkpoint!r} does not exist; "
                             "give a training workdir, a variables checkpoint or a .pth file")
-  if config.eval_aggregate not in eval_lib.AGGREGATES:
-    raise ValueError(f"config.eval_aggregate must be one of {eval_lib.AGGREGATES}, got "
+  if config.eval_aggregate not in eval_loop.AGGREGATES:
+    raise ValueError(f"config.eval_aggregate must be one of {eval_loop.AGGREGATES}, got "
                      f"{config.eval_aggregate!r}")
 
 
@@ -117,8 +117,8 @@ def _host_variables(state):
 
 def _init_from_checkpoint(state, path, mesh):
   """Replaces the state's params and batch_stats by those of checkpoint `path` (fine-tuning):
-  any format of `checkpoints.load_variables` (a training run, converted release weights, a .pth)."""
-  variables, _ = checkpoints.load_variables(path)
+  any format of `formats.load_variables` (a training run, converted release weights, a .pth)."""
+  variables, _ = formats.load_variables(path)
   for key in ("params", "batch_stats"):
     expected, found = jax.tree.structure(getattr(state, key)), jax.tree.structure(variables[key])
     if expected != found:
@@ -248,7 +248,7 @@ def train_and_evaluate(config, workdir):
   # XLA:CPU compiles the threefry bits of ~400 initialisers for minutes; RngBitGenerator keys
   # compile several times faster (the key only seeds the initialisation).
   rng = jax.random.key(config.seed, impl="rbg")
-  ckpt = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"),
+  ckpt = formats.Checkpointer(os.path.join(workdir, "checkpoints"),
                                   keep=config.keep_checkpoints)
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   if ckpt.latest_step() is not None:
@@ -323,7 +323,7 @@ def train_and_evaluate(config, workdir):
         if eval_now:
           variables = _host_variables(state)
           for split, dataset in eval_data.items():
-            eval_lib.evaluate_and_log(config, variables, dataset, split, step, writer, workdir)
+            eval_loop.evaluate_and_log(config, variables, dataset, split, step, writer, workdir)
           tick = time.time()
       else:  # the last step done: a signal during it still ends the run as Interrupted
         stopping = stop.agreed()

@@ -5,7 +5,7 @@
   state, metrics = programs.train_step(state, sharded_batch)
 
 The functions are pure; `make_programs` jits them with the config's model and optimizer
-bound. srh_jax/train_lib.py runs the loop around them; benchmarks differentiate
+bound. srh_jax/train/loop.py runs the loop around them; benchmarks differentiate
 `compute_loss`.
 """
 
@@ -20,10 +20,10 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
-from srh_jax import host_memory
-from srh_jax import losses
-from srh_jax import sharding
 from srh_jax.models import srhnet
+from srh_jax.train import host_memory
+from srh_jax.train import losses
+from srh_jax.train import sharding
 
 
 @flax.struct.dataclass

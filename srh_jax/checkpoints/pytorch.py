@@ -4,7 +4,7 @@
   srh-predict left.png right.png --checkpoint converted/kitti --pfm
 
 A release checkpoint is a dict whose 'state_dict' holds the keys of
-srh_jax/reference/srhnet_pytorch_state_dict.txt, each prefixed 'module.' (saved from
+srh_jax/checkpoints/reference/srhnet_pytorch_state_dict.txt, each prefixed 'module.' (saved from
 DataParallel). The conversion moves convolution weights from (out, in, kh, kw) to
 (kh, kw, in, out); transposed-convolution weights from (in, out, kh, kw) to
 (kh, kw, in, out), unflipped, since `ops.conv.conv_transpose` flips the kernel itself;
@@ -67,7 +67,7 @@ def reference_shapes():
   Returns:
     dict key -> shape tuple, read from the packaged reference list.
   """
-  text = importlib.resources.files("srh_jax").joinpath(REFERENCE).read_text()
+  text = importlib.resources.files("srh_jax.checkpoints").joinpath(REFERENCE).read_text()
   shapes = {}
   for line in text.splitlines():
     key, shape, _ = re.fullmatch(r"(\S+) \(([\d, ]*)\) (\w+)", line.strip()).groups()
@@ -143,7 +143,7 @@ def convert_state_dict(state_dict):
       if keys:
         problems.append(f"{len(keys)} {title}:\n  " + "\n  ".join(keys))
     raise CheckpointMismatchError(
-        "the state_dict is not the released SRH-Net's (see srh_jax/" + REFERENCE + "):\n"
+        "the state_dict is not the released SRH-Net's (see srh_jax/checkpoints/" + REFERENCE + "):\n"
         + "\n".join(problems))
 
   variables = {"params": {}, "batch_stats": {}}

@@ -4,7 +4,7 @@ Written from ../shared/SPEC.md (the pipeline, the feature extractor, the ConvGRU
 the aggregation step's table, rows 1-16) with the module names of the release's state_dict
 (shared/reference/srhnet_pytorch_state_dict.txt), so `load_state_dict(strict=True)` takes a
 release checkpoint's keys as they are. Not the release's code, and independent of
-`srh_jax.convert_pytorch`'s tables: the parity test converts this module's state_dict with
+`srh_jax.checkpoints.pytorch`'s tables: the parity test converts this module's state_dict with
 the converter and compares the two networks end to end.
 
   model = release_torch.ReleaseSRHNet(max_disp=48)
@@ -25,8 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from srh_jax import convert_pytorch
-from srh_jax import losses
+from srh_jax.checkpoints import pytorch
+from srh_jax.train import losses
 
 
 def _convbn(in_channels, out_channels, kernel, stride=1, padding=1, dilation=1):
@@ -331,7 +331,7 @@ def gradients_in_our_layout(grads, state_dict):
   Returns:
     nested dict of float32 numpy arrays, the layout of our "params".
   """
-  variables, _ = convert_pytorch.convert_state_dict(
+  variables, _ = pytorch.convert_state_dict(
       {k: grads.get(k, v) for k, v in state_dict.items()})
   return variables["params"]
 
@@ -339,7 +339,7 @@ def gradients_in_our_layout(grads, state_dict):
 def our_training_pass(model, variables, left, right, gt, weights):
   """`training_pass` on our side: SRHNet in training mode and `losses.disparity_loss`.
 
-  What `train_lib.compute_loss` computes, keeping both heads' disparities.
+  What `train_step.compute_loss` computes, keeping both heads' disparities.
 
   Args:
     model: an `SRHNet` (srh aggregation).

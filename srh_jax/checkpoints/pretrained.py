@@ -1,6 +1,6 @@
 """The weights trained in this project, shipped inside the package, and their loader.
 
-  variables, model_config = srh_jax.pretrained.load()
+  variables, model_config = srh_jax.checkpoints.pretrained.load()
   disparity = srh_jax.predict(variables, left_uint8, right_uint8, max_disp=192)
 
 `srh-predict` and `python -m srh_jax.export` use them when no --checkpoint is given, and
@@ -9,11 +9,11 @@ what they score is the README's model card; the file records its own provenance 
 
 Packaging them from a training run (the recipe is configs/pretrain.py):
 
-  python -m srh_jax.package_weights --checkpoint RUN_WORKDIR
+  python -m srh_jax.checkpoints.package --checkpoint RUN_WORKDIR
 
 Format: one .npz file holding every leaf of "params" and "batch_stats" under its '/'-joined
 path ("params/feature/firstconv_0/conv/kernel", ...) and "meta", a JSON string with the format
-name, the model fields (`checkpoints.MODEL_FIELDS`) and the provenance.
+name, the model fields (`formats.MODEL_FIELDS`) and the provenance.
 """
 
 import json

@@ -13,7 +13,7 @@ padding at the top and left to `inference.padded_size`, the network, and the cro
 The batch size is symbolic; height, width and max_disp are fixed at export time.
 
 With --format onnx it writes an ONNX model of one (H, W, 3) pair for onnxruntime instead
-(`onnx_model`; srh_jax/export_onnx.py, the onnx extra).
+(`onnx_model`; srh_jax/export/onnx.py, the onnx extra).
 """
 
 import argparse
@@ -21,11 +21,11 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from srh_jax import checkpoints
-from srh_jax import export_onnx
-from srh_jax import inference
-from srh_jax import pretrained
+from srh_jax.checkpoints import formats
+from srh_jax.checkpoints import pretrained
 from srh_jax.data import transforms
+from srh_jax.export import onnx as onnx_export
+from srh_jax import inference
 from srh_jax.models import srhnet
 
 
@@ -38,7 +38,7 @@ def evaluation_function(variables, height, width, max_disp, *, standardize=None,
     height, width: the image size the function takes.
     max_disp: disparity range (a multiple of 4).
     standardize: uint8 (B, H, W, 3) -> float32 per-image standardisation; default
-      `transforms.standardize` (the ONNX export passes its own, `export_onnx.standardize`).
+      `transforms.standardize` (the ONNX export passes its own, `onnx_export.standardize`).
     **model_options: further `SRHNet` fields (aggregation, regression, ...).
 
   Returns:
@@ -79,21 +79,21 @@ def export(variables, height, width, max_disp, *, platforms=("cpu",), **model_op
 
 
 def onnx_model(variables, height, width, max_disp, **model_options):
-  """`evaluation_function` for one image pair, converted to ONNX (`export_onnx`).
+  """`evaluation_function` for one image pair, converted to ONNX (`onnx_export`).
 
   Args:
     variables, height, width, max_disp, **model_options: as `evaluation_function`; the
-      convolutions are always XLA's, the standardisation `export_onnx.standardize`.
+      convolutions are always XLA's, the standardisation `onnx_export.standardize`.
 
   Returns:
     the `onnx.ModelProto`: uint8 "left", "right" (height, width, 3) -> float32 "disparity"
     (height, width).
   """
-  export_onnx.check_size(height, width)
+  onnx_export.check_size(height, width)
   model_options = dict(model_options, conv_backend="xla")
   fn = evaluation_function(variables, height, width, max_disp,
-                           standardize=export_onnx.standardize, **model_options)
-  return export_onnx.convert(lambda left, right: fn(left[None], right[None])[0], height, width)
+                           standardize=onnx_export.standardize, **model_options)
+  return onnx_export.convert(lambda left, right: fn(left[None], right[None])[0], height, width)
 
 
 def main(argv=None):
@@ -106,7 +106,7 @@ def main(argv=None):
   parser.add_argument("--checkpoint",
                       help="a variables checkpoint, a training run's workdir / checkpoint, a "
                       "weights file or a released .pth file (needs torch); default: the weights "
-                      "shipped with the package (srh_jax.pretrained)")
+                      "shipped with the package (srh_jax.checkpoints.pretrained)")
   parser.add_argument("--height", type=int, required=True, help="image height")
   parser.add_argument("--width", type=int, required=True, help="image width")
   parser.add_argument("--max_disp", type=int, required=True, help="disparity range, multiple of 4")
@@ -118,17 +118,17 @@ def main(argv=None):
   try:
     srhnet.check_max_disp(args.max_disp, "--max_disp")
     if args.format == "onnx":
-      export_onnx.check_size(args.height, args.width)
+      onnx_export.check_size(args.height, args.width)
   except ValueError as e:
     parser.error(str(e))
-  variables, model_config = (checkpoints.load_variables(args.checkpoint) if args.checkpoint
+  variables, model_config = (formats.load_variables(args.checkpoint) if args.checkpoint
                              else pretrained.load())
   if args.format == "onnx":
     _main_onnx(args, variables, model_config)
     return
   exported = export(variables, args.height, args.width, args.max_disp,
                     platforms=args.platforms.split(","), regression=args.regression,
-                    **checkpoints.model_options(model_config))
+                    **formats.model_options(model_config))
   data = exported.serialize()
   with open(args.out, "wb") as f:
     f.write(data)
@@ -140,8 +140,8 @@ def main(argv=None):
 def _main_onnx(args, variables, model_config):
   """`main`'s --format onnx: one self-contained .onnx file."""
   model = onnx_model(variables, args.height, args.width, args.max_disp,
-                     regression=args.regression, **checkpoints.model_options(model_config))
-  size = export_onnx.save(model, args.out)
+                     regression=args.regression, **formats.model_options(model_config))
+  size = onnx_export.save(model, args.out)
   print(f"wrote {args.out} ({size / 2**20:.1f} MiB): ONNX, uint8 left, right ({args.height}, "
         f"{args.width}, 3) -> disparity ({args.height}, {args.width}), max_disp {args.max_disp}")
 

@@ -3,7 +3,7 @@
   python evaluate.py --config=configs/sceneflow.py --checkpoint=runs/sceneflow --output_dir=out
 
 Each image is run as `srh_jax.predict` runs it (standardised, zero-padded at the top and left to
-the model's grid, cropped back). Metrics follow srh_jax/metrics.py: the "all" mask is
+the model's grid, cropped back). Metrics follow srh_jax/evaluation/metrics.py: the "all" mask is
 valid & gt < max_disp, the "noc/" mask adds non-occluded where the dataset has occlusion masks;
 aggregates are both pooled over pixels and averaged over images, and metrics.json says which one
 its top-level numbers are (config.eval_aggregate).
@@ -20,15 +20,15 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from srh_jax import baselines
-from srh_jax import checkpoints
-from srh_jax import inference
-from srh_jax import metrics
-from srh_jax import run_log
-from srh_jax import visualize
+from srh_jax.checkpoints import formats
 from srh_jax.data import datasets
-from srh_jax.data import io
+from srh_jax.data import readers
+from srh_jax.evaluation import baselines
+from srh_jax.evaluation import metrics
+from srh_jax import inference
 from srh_jax.models import srhnet
+from srh_jax.train import run_log
+from srh_jax import visualize
 
 AGGREGATES = ("pooled", "mean_over_images")
 # config.model holds exactly these: `SRHNet(max_disp=config.max_disp, **config.model)`.
@@ -88,7 +88,7 @@ def evaluate(predict, dataset, *, max_disp, num_images=-1, on_prediction=None, p
 
   Args:
     predict: (left, right) uint8 (H, W, 3) images -> (H, W) float32 disparity: the network
-      (`network_predictor`) or a baseline (`srh_jax.baselines`); or a dict with "disparity"
+      (`network_predictor`) or a baseline (`srh_jax.evaluation.baselines`); or a dict with "disparity"
       and optional "confidence" and "lr_consistent" (`metrics.Accumulator.reliability`).
     dataset: sequence of samples ("left", "right", "disparity", "valid", optional "nocc", "name").
     max_disp: disparity range at test time; also the metrics' gt < max_disp mask.
@@ -169,7 +169,7 @@ def saved_config(checkpoint):
   """The config saved with a training checkpoint (a run's workdir, its checkpoints folder or
   one step's folder), as a ConfigDict; ValueError for a checkpoint that holds none."""
   try:
-    return ml_collections.ConfigDict(checkpoints.load_config(checkpoint))
+    return ml_collections.ConfigDict(formats.load_config(checkpoint))
   except FileNotFoundError as e:
     raise ValueError(f"{checkpoint} holds no saved config (only training checkpoints do: {e}); "
                      "pass one, e.g. --config=configs/kitti2015.py") from None
@@ -188,10 +188,10 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_im
   Args:
     config: ConfigDict of configs/default.py (data, eval_split, model, max_disp, eval_max_disp,
       eval_aggregate).
-    checkpoint: any format of `checkpoints.load_variables`: a training run's workdir, its
+    checkpoint: any format of `formats.load_variables`: a training run's workdir, its
       checkpoints folder or one step's folder; a variables checkpoint (converted release
       weights); a weights file; a released .pth file (needs torch). None with `baseline`.
-    baseline: instead of a network, score a classical method of `srh_jax.baselines.METHODS`
+    baseline: instead of a network, score a classical method of `srh_jax.evaluation.baselines.METHODS`
       ("sgbm") through the same protocol.
     output_dir: where to write (created).
     num_images: -1 for the whole split, else that many evenly spaced images.
@@ -209,12 +209,12 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_im
   if baseline is not None:
     predict, method = baselines.predictor(baseline, max_disp), baselines.describe(baseline)
   else:
-    variables, model_config = checkpoints.load_variables(checkpoint)
+    variables, model_config = formats.load_variables(checkpoint)
     if model_config.get("aggregation", config.model.aggregation) != config.model.aggregation:
       raise ValueError(f"{checkpoint} holds an aggregation {model_config['aggregation']!r} model "
                        f"but config.model.aggregation is {config.model.aggregation!r}")
     try:
-      step = checkpoints.training_step(checkpoint)
+      step = formats.training_step(checkpoint)
     except FileNotFoundError:
       step = None  # a variables checkpoint, a weights file or a .pth file
     options = dict(config.model)
@@ -234,10 +234,10 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_im
     del position
     stem = os.path.join(prediction_dir, _file_stem(sample["name"]))
     if isinstance(prediction, dict):
-      io.write_pfm(stem + "_confidence.pfm", prediction["confidence"])
+      readers.write_pfm(stem + "_confidence.pfm", prediction["confidence"])
       visualize.write_mask(stem + "_lr.png", prediction["lr_consistent"])
       prediction = prediction["disparity"]
-    io.write_pfm(stem + ".pfm", prediction)
+    readers.write_pfm(stem + ".pfm", prediction)
     visualize.write_png(stem + ".png", visualize.colorize_disparity(prediction, 0, max_disp))
 
   logging.info("Evaluating %s on %s/%s, max_disp %d", method, config.data.name,

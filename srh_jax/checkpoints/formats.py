@@ -1,8 +1,8 @@
 """Every checkpoint format of srh-jax, and one loader of model variables for all of them.
 
-  variables, model_config = checkpoints.load_variables(path)       # any format below
+  variables, model_config = formats.load_variables(path)       # any format below
   model = SRHNet(max_disp=..., aggregation=model_config.get("aggregation", "srh"))
-  ckpt = checkpoints.Checkpointer(workdir + "/checkpoints", keep=3)  # training
+  ckpt = formats.Checkpointer(workdir + "/checkpoints", keep=3)  # training
   ckpt.save(step, state, config, data_state)
   state, config_dict, data_state = ckpt.restore(abstract_state)       # latest step
 
@@ -20,9 +20,9 @@ The formats:
   weights (`MODEL_FIELDS`: max_disp at training, aggregation, the evaluation BatchNorm
   statistics) in `model.json`. The converted
   release weights take this form.
-- A weights file (`srh_jax.pretrained`): one .npz of the variables and model fields; the
+- A weights file (`srh_jax.checkpoints.pretrained`): one .npz of the variables and model fields; the
   weights trained in this project ship in this form.
-- The authors' released PyTorch `.pth` file, converted as it is read (`srh_jax.convert_pytorch`;
+- The authors' released PyTorch `.pth` file, converted as it is read (`srh_jax.checkpoints.pytorch`;
   needs torch, `pip install 'srh-jax[torch]'`).
 """
 
@@ -37,9 +37,9 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from srh_jax import convert_pytorch
-from srh_jax import pretrained
-from srh_jax import sharding
+from srh_jax.checkpoints import pretrained
+from srh_jax.checkpoints import pytorch
+from srh_jax.train import sharding
 
 VARIABLES_SUBDIR = "variables"
 MODEL_FILE = "model.json"
@@ -263,12 +263,12 @@ def _load_variables_checkpoint(path):
 
 def _load_torch(path):
   try:
-    state_dict = convert_pytorch.load_torch_checkpoint(path)
+    state_dict = pytorch.load_torch_checkpoint(path)
   except (OSError, EOFError, RuntimeError, pickle.UnpicklingError) as e:
     raise ValueError(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e}); pass "
                      "a released .pth file, a variables checkpoint or a training workdir") from e
-  variables, _ = convert_pytorch.convert_state_dict(state_dict)
-  return variables, {"max_disp": convert_pytorch.RELEASE_MAX_DISP, "aggregation": "srh"}
+  variables, _ = pytorch.convert_state_dict(state_dict)
+  return variables, {"max_disp": pytorch.RELEASE_MAX_DISP, "aggregation": "srh"}
 
 
 def load_variables(path):
@@ -277,7 +277,7 @@ def load_variables(path):
   Args:
     path: a training checkpoint (a run's workdir, its checkpoints folder, or one step's
       folder: the latest step unless a step's folder is given), a variables checkpoint
-      (`save_variables`), a weights file (`srh_jax.pretrained`, .npz), or a released PyTorch
+      (`save_variables`), a weights file (`srh_jax.checkpoints.pretrained`, .npz), or a released PyTorch
       .pth file (converted on the fly; needs torch).
 
   Returns:
@@ -301,7 +301,7 @@ def load_variables(path):
   return _load_training_variables(path), _training_model_config(path)
 
 
-def convert_torch_checkpoint(checkpoint_path, out_dir, *, max_disp=convert_pytorch.RELEASE_MAX_DISP,
+def convert_torch_checkpoint(checkpoint_path, out_dir, *, max_disp=pytorch.RELEASE_MAX_DISP,
                              overwrite=False):
   """Converts a released .pth file into a variables checkpoint directory.
 
@@ -312,10 +312,10 @@ def convert_torch_checkpoint(checkpoint_path, out_dir, *, max_disp=convert_pytor
     overwrite: replace an existing out_dir.
 
   Returns:
-    (variables, dropped) as `convert_pytorch.convert_state_dict` returns them.
+    (variables, dropped) as `pytorch.convert_state_dict` returns them.
   """
-  variables, dropped = convert_pytorch.convert_state_dict(
-      convert_pytorch.load_torch_checkpoint(checkpoint_path))
+  variables, dropped = pytorch.convert_state_dict(
+      pytorch.load_torch_checkpoint(checkpoint_path))
   save_variables(out_dir, variables, {"max_disp": max_disp, "aggregation": "srh"},
                  source=f"converted from the PyTorch checkpoint {checkpoint_path}",
                  overwrite=overwrite)
@@ -329,7 +329,7 @@ def main(argv=None):
       description="Converts the authors' released PyTorch checkpoint into a variables checkpoint.")
   parser.add_argument("checkpoint", help="the released .pth file")
   parser.add_argument("out_dir", help="directory for the converted variables checkpoint")
-  parser.add_argument("--max_disp", type=int, default=convert_pytorch.RELEASE_MAX_DISP,
+  parser.add_argument("--max_disp", type=int, default=pytorch.RELEASE_MAX_DISP,
                       help="disparity range the weights were trained with (default %(default)s)")
   parser.add_argument("--overwrite", action="store_true", help="replace an existing out_dir")
   args = parser.parse_args(argv)

@@ -1,8 +1,8 @@
-"""Packages a training run's weights as a weights file (`srh_jax.pretrained`'s format).
+"""Packages a training run's weights as a weights file (`srh_jax.checkpoints.pretrained`'s format).
 
-  python -m srh_jax.package_weights --checkpoint RUN_WORKDIR [--out FILE.npz] [--note TEXT]
+  python -m srh_jax.checkpoints.package --checkpoint RUN_WORKDIR [--out FILE.npz] [--note TEXT]
 
-The default --out is the file the package ships (srh_jax/weights/srhnet_synthetic.npz); the
+The default --out is the file the package ships (srh_jax/checkpoints/weights/srhnet_synthetic.npz); the
 provenance records the checkpoint, its step, the packaging time and the run's config.
 """
 
@@ -10,8 +10,8 @@ import argparse
 import datetime
 import os
 
-from srh_jax import checkpoints
-from srh_jax import pretrained
+from srh_jax.checkpoints import formats
+from srh_jax.checkpoints import pretrained
 
 
 def main(argv=None):
@@ -22,11 +22,11 @@ def main(argv=None):
   parser.add_argument("--out", default=str(pretrained.WEIGHTS), help="the .npz file to write")
   parser.add_argument("--note", default="", help="free text kept in the provenance")
   args = parser.parse_args(argv)
-  variables, model_config = checkpoints.load_variables(args.checkpoint)
-  config = checkpoints.load_config(args.checkpoint)
+  variables, model_config = formats.load_variables(args.checkpoint)
+  config = formats.load_config(args.checkpoint)
   provenance = {
       "checkpoint": os.path.abspath(args.checkpoint),
-      "step": checkpoints.training_step(args.checkpoint),
+      "step": formats.training_step(args.checkpoint),
       "packaged": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
       "config": config,
       "note": args.note,

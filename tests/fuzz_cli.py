@@ -3,7 +3,7 @@
 Each predict case runs `cli.console_main(argv)` in this process on small files written to a
 temporary folder; the model (random weights and the prediction) is replaced by stubs that
 record that they were reached, so a check that comes after the model's work shows, and the
-cases run in seconds. Each config case runs `train_lib.train_and_evaluate` with the training
+cases run in seconds. Each config case runs `train.loop.train_and_evaluate` with the training
 programs replaced by a stub likewise; train.py prints the ValueError or OSError it raises as one
 line with exit status 2 (a subprocess test in tests/test_cli_errors.py checks that).
 
@@ -13,7 +13,7 @@ work began), "exit_0" (no error: a silent loss for a bad case, the expected outc
 one, listed separately).
 
 Run:
-  .venv/bin/python -m benchmarks.fuzz_cli
+  .venv/bin/python -m tests.fuzz_cli
 """
 
 import contextlib
@@ -28,8 +28,8 @@ import numpy as np
 from configs import synthetic
 from srh_jax import cli
 from srh_jax import inference
-from srh_jax import train_lib
-from srh_jax import train_step
+from srh_jax.train import loop as train_loop
+from srh_jax.train import step as train_step
 
 OUTCOMES = ("one_line_error", "traceback", "model_reached", "exit_0")
 _CALIB = "cam0=[700 0 40; 0 700 30; 0 0 1]\ndoffs=0\nbaseline=100\nndisp=16\n"
@@ -230,7 +230,7 @@ def run_config_case(changes, workdir):
 
   with unittest.mock.patch.object(train_step, "make_programs", stub):
     try:
-      train_lib.train_and_evaluate(_tiny_config(changes), workdir)
+      train_loop.train_and_evaluate(_tiny_config(changes), workdir)
     except (ValueError, OSError) as e:
       return "one_line_error", str(e)
     except ModelReached as e:

@@ -1,1 +1,0 @@
-"""Native kernels for XLA:CPU (oneDNN convolutions)."""

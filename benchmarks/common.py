@@ -23,12 +23,11 @@ import numpy as np
 
 from srh_jax.models import aggregation
 from srh_jax.models import cost
+from srh_jax.models import srhnet
 from srh_jax.ops import conv
 from srh_jax.train import host_memory
 from srh_jax.train import step as train_step
 
-# Per-head loss weights: the paper's 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0.
-LOSS_WEIGHTS = {"srh": (0.4, 1.2), "stacked_gru": (1.0,), "cnn3d": (0.5, 0.7, 1.0)}
 GIB = 2.0 ** 30
 
 
@@ -74,7 +73,7 @@ def train_fn(model, distribution_weight=0.0):
   """(variables, left, right, gt) -> ((loss, aux), grads w.r.t. params) of
   `train_step.compute_loss` (with the distribution loss at this weight), every pixel's ground
   truth valid (the loss still covers only 0 < gt < max_disp)."""
-  weights = LOSS_WEIGHTS[model.aggregation]
+  weights = srhnet.LOSS_WEIGHTS[model.aggregation]
 
   def loss_fn(params, batch_stats, left, right, gt):
     batch = {"left": left, "right": right, "disparity": gt, "valid": jnp.ones(gt.shape, bool)}
@@ -133,8 +132,7 @@ def compiled_flops(compiled):
 
 
 def step_module(model):
-  return {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep}[
-      model.aggregation](model.dtype)
+  return srhnet.AGGREGATORS[model.aggregation](model.dtype)
 
 
 def pass_flops(model, mode, batch, height, width, variables, compiled=None):

@@ -27,11 +27,11 @@ from absl import flags
 import cv2
 import numpy as np
 
+from configs import default
 from srh_jax.data import datasets
 from srh_jax.data import pipeline
 from srh_jax.data import readers
 from srh_jax.data import synthetic
-from srh_jax.data import transforms
 from srh_jax import visualize
 
 _HEIGHT = flags.DEFINE_integer("height", 256, "Pair height.")
@@ -72,7 +72,7 @@ def _reader_row(height, width, count):
       cv2.imwrite(os.path.join(root, "left", f"{i:04d}.png"), sample["left"][..., ::-1])
       cv2.imwrite(os.path.join(root, "right", f"{i:04d}.png"), sample["right"][..., ::-1])
       readers.write_pfm(os.path.join(root, "disparity", f"{i:04d}.pfm"), sample["disparity"])
-    config = datasets.default_data_config()
+    config = default.get_config().data
     config.name, config.root = "folder", root
     dataset = datasets.build(config, "train")
     return _time_pairs(lambda i: dataset[i % len(dataset)], count)
@@ -154,8 +154,8 @@ def main(argv):
                                        height=height,
                                        width=width,
                                        max_disp=max_disp)
-  release = transforms.default_augment_config()
-  strong = transforms.default_augment_config()
+  release = default.get_config().data.augment
+  strong = default.get_config().data.augment
   strong.update(photometric=True, occlusion=True, scaling=True)
   for augment_name, augment in (("crop only", release), ("all augmentations", strong)):
     for workers in (int(w) for w in _WORKERS.value):

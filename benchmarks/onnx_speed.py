@@ -1,6 +1,6 @@
 """The ONNX export in onnxruntime against `srh_jax.predict` (jit, XLA's and oneDNN's convolutions).
 
-For each max_disp: random weights (`inference.random_variables`) exported with
+For each max_disp: random weights (`formats.random_variables`) exported with
 `export.onnx_model` at --size, one random uint8 pair; the seconds of one pair, uint8 in and
 disparity out (standardisation, padding and crop included on both sides), fastest of
 --repeats runs after a warm-up run; and the largest difference of the ONNX disparity from
@@ -17,6 +17,7 @@ import numpy as np
 import onnxruntime
 
 from benchmarks import common
+from srh_jax.checkpoints import formats
 from srh_jax.export import stablehlo
 from srh_jax import inference
 from srh_jax.ops import conv
@@ -35,7 +36,7 @@ def fastest(fn, repeats):
 
 def rows_for(max_disp, height, width, repeats, backends):
   """The table rows of one max_disp: onnxruntime, then predict on each backend."""
-  variables = inference.random_variables(0)
+  variables = formats.random_variables(0)
   rng = np.random.default_rng(0)
   left = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
   right = np.roll(left, -8, axis=1)

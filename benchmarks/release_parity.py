@@ -41,7 +41,7 @@ from srh_jax.checkpoints import release_torch
 from srh_jax.models import srhnet
 
 # The release's loss weights (SPEC, Training).
-RELEASE_LOSS_WEIGHTS = (0.4, 1.2)
+RELEASE_LOSS_WEIGHTS = srhnet.LOSS_WEIGHTS["srh"]
 # Their exact gradient is zero (a constant added to every cost cancels in the softmax).
 ZERO_GRADIENT = ("['aggregator']['head1']['conv']['bias']",
                  "['aggregator']['head2']['conv']['bias']")

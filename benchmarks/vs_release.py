@@ -62,7 +62,7 @@ def release_worker(config):
     model.zero_grad()
     d1, d2 = model(left, right)
     mask = (gt > 0) & (gt < config["max_disp"])
-    # common.LOSS_WEIGHTS["srh"]; common is not imported here, since it would load JAX into
+    # srhnet.LOSS_WEIGHTS["srh"]; srh_jax is not imported here, since it would load JAX into
     # the release's process and its peak RSS.
     loss = (0.4 * F.smooth_l1_loss(d1[mask], gt[mask]) +
             1.2 * F.smooth_l1_loss(d2[mask], gt[mask]))

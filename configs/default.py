@@ -5,9 +5,9 @@
 Values here are the paper's Scene Flow recipe (see configs/sceneflow.py for the data).
 """
 
-import ml_collections
+import math
 
-from srh_jax.data import datasets
+import ml_collections
 
 
 def get_config():
@@ -34,8 +34,50 @@ def get_config():
   # what training at batch 1 normalises with; srh_jax.models.features).
   config.model.batch_norm = "running"
 
-  # Data: which dataset, where it lives, augmentation (srh_jax.data.datasets).
-  config.data = datasets.default_data_config()
+  # Data (srh_jax.data.datasets.build(config.data, split); the accepted roots and the splits
+  # of each dataset are in that module's docstring).
+  config.data = ml_collections.ConfigDict()
+  # "synthetic", "sceneflow", "flyingthings_subset", "kitti2015", "kitti2012", "middlebury",
+  # "eth3d" or "folder" (left/, right/, optional disparity/ with the images' file stems).
+  config.data.name = "synthetic"
+  config.data.root = ""  # the dataset's directory ("" for synthetic)
+  config.data.sceneflow_pass = "cleanpass"  # pass of the train split: "cleanpass" or "finalpass"
+  config.data.sceneflow_eval_pass = "finalpass"  # pass of the val and test splits
+  # val = this many FlyingThings3D TEST pairs, evenly spaced (0: all of TEST; test is all 4,370).
+  config.data.sceneflow_val_size = 400
+  config.data.kitti_gt = "occ"  # KITTI ground truth: "occ" (all pixels) or "noc" (non-occluded)
+  # True: train leaves out the literature's validation ids (folders.KITTI2015_VAL /
+  # KITTI2012_VAL); False: train is every training pair, as for a benchmark submission.
+  config.data.kitti_val_holdout = True
+  # "Q", "H", "F" (MiddEval3) or "full" (the 2014 full-size scenes, perfect calibration).
+  config.data.middlebury_resolution = "Q"
+  # Synthetic pairs (srh_jax.data.synthetic.generate): train, val, test and val_ood draw with
+  # seeds synthetic_seed + 0, 1, 2, 3.
+  config.data.synthetic_seed = 0
+  config.data.synthetic_length = 100_000  # pairs of the train split
+  config.data.synthetic_val_length = 200  # pairs of each of the val, test and val_ood splits
+  config.data.synthetic_height = 288
+  config.data.synthetic_width = 640
+  config.data.synthetic_max_disp = 192  # every disparity lies in [0, synthetic_max_disp)
+  config.data.synthetic_integer_disparity = False  # round the ground truth to whole pixels
+  # View-dependent camera effects (exposure, gamma, colour, blur, noise, JPEG, highlights).
+  config.data.synthetic_photometry = True
+  config.data.synthetic_noise_std = 2.0  # sensor noise, in uint8 levels
+  # Training augmentation (srh_jax.data.transforms.augment); all off is the release's recipe
+  # (a random crop only).
+  config.data.augment = ml_collections.ConfigDict()
+  config.data.augment.photometric = False  # colour jitter
+  config.data.augment.brightness = 0.4  # factor drawn from [1 - x, 1 + x]
+  config.data.augment.contrast = 0.4  # factor drawn from [1 - x, 1 + x]
+  config.data.augment.saturation = 0.4  # factor drawn from [1 - x, 1 + x]
+  config.data.augment.hue = 0.5 / math.pi  # shift drawn from [-x, x], in fractions of the circle
+  config.data.augment.gamma = (0.8, 1.2)  # (low, high) exponent range
+  config.data.augment.asymmetric_prob = 0.2  # probability that the views get independent jitter
+  config.data.augment.occlusion = False  # a random patch of the right view covered
+  config.data.augment.occlusion_prob = 0.5  # probability per sample
+  config.data.augment.occlusion_size = (50, 100)  # (low, high) side length, px
+  config.data.augment.scaling = False  # random rescaling (disparity scaled with the width)
+  config.data.augment.scale_log2 = (-0.2, 0.4)  # (low, high) range of log2 of the scale
   config.train_split = "train"
   config.eval_split = "test"
   # Further splits evaluated during training beside eval_split (e.g. ("val_ood",) for the

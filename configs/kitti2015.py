@@ -1,4 +1,5 @@
-"""KITTI 2015 fine-tuning from a Scene Flow checkpoint: 800 epochs, lr 1e-3, 1e-4 after epoch 400.
+"""KITTI 2015 fine-tuning from a Scene Flow checkpoint (config.init_checkpoint, set on the
+command line): 800 epochs, lr 1e-3, 1e-4 after epoch 400; the rest is configs/default.py's.
 
   python train.py --config=configs/kitti2015.py --workdir=runs/kitti2015 \
       --config.data.root=/data/kitti2015 --config.init_checkpoint=runs/sceneflow/checkpoints
@@ -15,17 +16,9 @@ def get_config():
   """Returns the KITTI 2015 fine-tuning ConfigDict."""
   config = default.get_config()
   config.data.name = "kitti2015"
-  config.train_split = "train"
   config.eval_split = "val"
-  config.crop_size = (256, 576)
-  config.batch_size = 3
-  config.max_disp = 192
   config.num_epochs = 800
-  config.learning_rate = 1e-3
   config.lr_drop_epochs = (400,)
-  config.lr_drop_factor = 0.1
-  config.loss_weights = (0.4, 1.2)
-  config.init_checkpoint = ""  # set to the Scene Flow run's checkpoints folder
   config.eval_every_steps = 6000
   config.num_eval_images = -1
   config.checkpoint_every_steps = 6000

@@ -1,5 +1,6 @@
 """The paper's Scene Flow recipe: 10 epochs on the 35,454 train pairs, Adam 1e-3, crop 256x576,
-batch 3, D = 192, loss 0.4 * d1 + 1.2 * d2; evaluated on FlyingThings3D TEST.
+batch 3, D = 192, loss 0.4 * d1 + 1.2 * d2; evaluated on FlyingThings3D TEST. These are
+configs/default.py's values; this file names the data.
 
   python train.py --config=configs/sceneflow.py --workdir=runs/sceneflow \
       --config.data.root=/data/SceneFlow
@@ -12,12 +13,4 @@ def get_config():
   """Returns the Scene Flow ConfigDict."""
   config = default.get_config()
   config.data.name = "sceneflow"
-  config.train_split = "train"
-  config.eval_split = "test"
-  config.crop_size = (256, 576)
-  config.batch_size = 3
-  config.max_disp = 192
-  config.num_epochs = 10
-  config.learning_rate = 1e-3
-  config.loss_weights = (0.4, 1.2)
   return config

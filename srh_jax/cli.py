@@ -177,7 +177,7 @@ def _parse_args(argv):
 def _load_weights(args):
   """(variables, model_config) from --checkpoint, --random_init or the shipped weights."""
   if args.random_init is not None:
-    return inference.random_variables(args.random_init), {"aggregation": "srh"}
+    return formats.random_variables(args.random_init), {"aggregation": "srh"}
   if args.checkpoint is None:
     return pretrained.load()
   try:
@@ -277,7 +277,7 @@ def main(argv=None):
     else:
       checks, disparity = {}, inference.predict(variables, left, right, **options)
     seconds = time.perf_counter() - start
-    size = inference.padded_size(h, w)
+    size = srhnet.padded_size(h, w)
     note = "" if size in seen_sizes else " (first pair of this size: includes compilation)"
     seen_sizes.add(size)
 

@@ -15,7 +15,6 @@ import math
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from srh_jax.data import transforms
@@ -38,12 +37,6 @@ def _as_batch(image, which):
   if image.shape[-1] == 1:
     image = np.repeat(image, 3, axis=-1)
   return image, batched
-
-
-def padded_size(height, width):
-  """The size the model runs at: multiples of 16, at least 256 in each direction."""
-  up = lambda n: max(256, -(-n // 16) * 16)
-  return up(height), up(width)
 
 
 @functools.lru_cache(maxsize=None)
@@ -76,7 +69,7 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
   """Disparity of the left view for uint8 image pairs of any size.
 
   Each image is standardised per channel (as the release does), zero-padded at the top
-  and left (as the release's test code does) to `padded_size`, and the disparity is
+  and left (as the release's test code does) to `srhnet.padded_size`, and the disparity is
   cropped back. With scale != 1 the pair is first resized by that factor (bicubic), the
   network runs with the range max_disp * scale (rounded up to a multiple of 4), and the
   disparity is resized back (bilinear) and divided by the factor.
@@ -105,61 +98,64 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
     raise ValueError(f"predict: confidence must be True, False, 'all' or one of "
                      f"{regression.CONFIDENCE_MEASURES}, got {confidence!r}")
   scales = check_scale(scale, "predict: scale")
-  if len(scales) > 1:
-    runs = [predict(variables, left, right, max_disp=max_disp, confidence="all", scale=s,
-                    **model_options) for s in scales]
-    narrowest = np.stack([m["std"] for _, m in runs]).argmax(0)[None]  # 1 / (1 + sigma)
-    pick = lambda maps: np.take_along_axis(np.stack(maps), narrowest, 0)[0]
-    disparity = pick([d for d, _ in runs])
-    if not measure:
-      return disparity
-    measures = {k: pick([m[k] for _, m in runs]) for k in runs[0][1]}
-    return disparity, measures if measure == "all" else measures[measure]
-  scale, = scales
   left, batched = _as_batch(left, "left")
   right, _ = _as_batch(right, "right")
   if left.shape != right.shape:
     raise ValueError(f"left and right images differ in shape: {left.shape} vs {right.shape}")
-  b, h, w, _ = left.shape
-  if scale != 1:
-    size = (max(1, round(w * scale)), max(1, round(h * scale)))
-    factor = size[0] / w
-    resize = lambda images: np.stack([cv2.resize(x, size, interpolation=cv2.INTER_CUBIC)
-                                      for x in images])
-    out = predict(variables, resize(left), resize(right), confidence=confidence,
-                  max_disp=4 * math.ceil(max_disp * factor / 4), **model_options)
+  # Several scales need every pass's "std" confidence to pick between them.
+  with_measures = bool(measure) or len(scales) > 1
+  runs = [_at_scale(variables, left, right, s, max_disp, with_measures, model_options)
+          for s in scales]
+  disparity, measures = runs[0]
+  if len(runs) > 1:
+    narrowest = np.stack([m["std"] for _, m in runs]).argmax(0)[None]  # 1 / (1 + sigma)
+    pick = lambda maps: np.take_along_axis(np.stack(maps), narrowest, 0)[0]
+    disparity = pick([d for d, _ in runs])
+    measures = {k: pick([m[k] for _, m in runs]) for k in measures}
+  unbatch = lambda x: x if batched else x[0]
+  if not measure:
+    return unbatch(disparity)
+  if measure == "all":
+    return unbatch(disparity), {k: unbatch(m) for k, m in measures.items()}
+  return unbatch(disparity), unbatch(measures[measure])
 
-    def back(x):  # (B, h', w') -> (B, H, W), or (H, W) for an unbatched pair
-      x = np.stack([cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) for m in x])
-      return x if batched else x[0]
 
-    if not measure:
-      return back(out) / factor
-    disparity, measures = out
-    if measure == "all":
-      measures = {k: back(m) for k, m in measures.items()}
-      measures["std"] = _std_in_pixels(measures["std"], factor)
-    else:
-      measures = back(measures)
-      if measure == "std":
-        measures = _std_in_pixels(measures, factor)
-    return back(disparity) / factor, measures
-  ph, pw = padded_size(h, w)
+def _at_scale(variables, left, right, scale, max_disp, confidence, model_options):
+  """`_run` on the (B, H, W, 3) pair resized by `scale` (bicubic) with the range max_disp *
+  scale (rounded up to a multiple of 4); the outputs resized back to (B, H, W) (bilinear), the
+  disparity divided by the factor and the "std" confidence in the original pixels."""
+  if scale == 1:
+    return _run(variables, left, right, max_disp, confidence, model_options)
+  _, h, w, _ = left.shape
+  size = (max(1, round(w * scale)), max(1, round(h * scale)))
+  factor = size[0] / w
+  resize = lambda images: np.stack([cv2.resize(x, size, interpolation=cv2.INTER_CUBIC)
+                                    for x in images])
+  disparity, measures = _run(variables, resize(left), resize(right),
+                             4 * math.ceil(max_disp * factor / 4), confidence, model_options)
+  back = lambda maps: np.stack([cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
+                                for m in maps])
+  if measures is not None:
+    measures = {k: back(m) for k, m in measures.items()}
+    measures["std"] = _std_in_pixels(measures["std"], factor)
+  return back(disparity) / factor, measures
+
+
+def _run(variables, left, right, max_disp, confidence, model_options):
+  """The network on a (B, H, W, 3) uint8 pair: standardised, zero-padded at the top and left
+  to `srhnet.padded_size`, cropped back. Returns (disparity (B, H, W), {measure: (B, H, W)}
+  with confidence, else None)."""
+  _, h, w, _ = left.shape
+  ph, pw = srhnet.padded_size(h, w)
   pad = ((0, 0), (ph - h, 0), (pw - w, 0), (0, 0))
   left = np.pad(transforms.standardize(left), pad)
   right = np.pad(transforms.standardize(right), pad)
-  out = _jitted_apply(bool(measure), max_disp=max_disp, **model_options)(variables, left, right)
-
-  def crop(x):
-    x = np.asarray(x)[:, ph - h:, pw - w:]
-    return x if batched else x[0]
-
-  if not measure:
-    return crop(out)
+  out = _jitted_apply(confidence, max_disp=max_disp, **model_options)(variables, left, right)
+  crop = lambda x: np.asarray(x)[:, ph - h:, pw - w:]
+  if not confidence:
+    return crop(out), None
   disparity, measures = out
-  if measure == "all":
-    return crop(disparity), {name: crop(m) for name, m in measures.items()}
-  return crop(disparity), crop(measures[measure])
+  return crop(disparity), {name: crop(m) for name, m in measures.items()}
 
 
 def right_disparity(variables, left, right, **predict_options):
@@ -205,35 +201,3 @@ def predict_with_checks(variables, left, right, *, lr_threshold=None, **predict_
     d_right, _ = right_disparity(variables, left, right, **predict_options)
     out["lr_consistent"] = geometry.lr_consistency(disparity, d_right, lr_threshold)
   return out
-
-
-@functools.lru_cache(maxsize=4)
-def random_variables(seed=0, **model_options):
-  """Random variables in `SRHNet(**model_options)`'s layout, for timing and memory checks.
-
-  Drawn directly from the tree's shapes (kernels normal with std 1/sqrt(fan_in), norm
-  scales near 1, running variances in [1, 2]) without tracing the model, so they take
-  seconds where `SRHNet().init` compiles the network; cached per arguments (the arrays are
-  immutable). Not the release's initialisation: train from `SRHNet().init`.
-
-  Returns:
-    {"params", "batch_stats"} of jax arrays.
-  """
-  image = jax.ShapeDtypeStruct((1, 256, 256, 3), jnp.float32)
-  shapes = jax.eval_shape(srhnet.SRHNet(**model_options).init, jax.random.key(0), image, image)
-  leaves, treedef = jax.tree_util.tree_flatten_with_path(shapes)
-  # numpy draws: jax.random would compile a kernel for every distinct shape.
-  rng = np.random.default_rng(seed)
-  values = []
-  for path, leaf in leaves:
-    name = path[-1].key
-    if name == "kernel":
-      value = rng.standard_normal(leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1]))
-    elif name == "var":
-      value = rng.uniform(1.0, 2.0, leaf.shape)
-    elif name == "scale":
-      value = 1.0 + 0.1 * rng.standard_normal(leaf.shape)
-    else:  # biases and running means
-      value = 0.1 * rng.standard_normal(leaf.shape)
-    values.append(jnp.asarray(value, leaf.dtype))
-  return jax.tree_util.tree_unflatten(treedef, values)

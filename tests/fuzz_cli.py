@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from configs import synthetic
+from srh_jax.checkpoints import formats
 from srh_jax import cli
 from srh_jax import inference
 from srh_jax.train import loop as train_loop
@@ -176,7 +177,7 @@ def predict_stubs(valid):
   predict = ((lambda variables, left, right, **kw: np.zeros(left.shape[:2], np.float32))
              if valid else _stub_predict)
   return [unittest.mock.patch.object(inference, "predict", predict),
-          unittest.mock.patch.object(inference, "random_variables", lambda seed, **kw: {})]
+          unittest.mock.patch.object(formats, "random_variables", lambda seed, **kw: {})]
 
 
 def config_cases():

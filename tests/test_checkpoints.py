@@ -10,11 +10,11 @@ import numpy as np
 import optax
 import pytest
 
+from configs import default
 from srh_jax.checkpoints import formats
 from srh_jax.checkpoints import pytorch
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
-from srh_jax.data import transforms
 from srh_jax.train import step as train_step
 
 
@@ -152,7 +152,7 @@ def test_restored_iterator_yields_the_batch_the_original_would_have(tmp_path):
   dataset = synthetic.SyntheticDataset(seed=0, length=5, height=48, width=64, max_disp=16)
   make = lambda: pipeline.make_train_iterator(
       dataset, batch_size=2, crop_size=(32, 48), seed=7,
-      augment=transforms.default_augment_config(), num_workers=0, max_disp=16)
+      augment=default.get_config().data.augment, num_workers=0, max_disp=16)
   original = make()
   for _ in range(3):  # past the end of the first epoch (2 batches of 2 out of 5)
     next(original)

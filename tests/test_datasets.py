@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from configs import default
 from srh_jax.data import datasets
 from srh_jax.data import readers
 from srh_jax.data import synthetic
@@ -35,7 +36,7 @@ def _kitti_png(path, value):
 
 
 def _config(name, root, **fields):
-  config = datasets.default_data_config()
+  config = default.get_config().data
   config.name, config.root = name, str(root)
   config.update(fields)
   return config
@@ -343,7 +344,7 @@ def test_config_errors(tmp_path):
 
 
 def test_default_config_fields():
-  config = datasets.default_data_config()
+  config = default.get_config().data
   for field in ("name", "root", "sceneflow_pass", "kitti_gt", "middlebury_resolution",
                 "synthetic_height", "augment"):
     assert field in config

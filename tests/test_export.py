@@ -12,7 +12,7 @@ H, W, MAX_DISP = 200, 250, 16
 
 
 def test_round_trip(tmp_path, capsys):
-  variables = inference.random_variables(0)
+  variables = formats.random_variables(0)
   formats.save_variables(tmp_path / "ckpt", variables, {"max_disp": 192, "aggregation": "srh"})
   out = tmp_path / "srhnet.jax"
   stablehlo.main([str(out), "--checkpoint", str(tmp_path / "ckpt"), "--height", str(H), "--width",

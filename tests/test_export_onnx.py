@@ -61,7 +61,7 @@ def _out_of_style_pair():
 # in px). The shipped weights are the case (0.01 px); random weights amplify less, so
 # the bound there is tighter.
 CASES = {
-    "random": (lambda: (inference.random_variables(0), {"max_disp": 192, "aggregation": "srh"}),
+    "random": (lambda: (formats.random_variables(0), {"max_disp": 192, "aggregation": "srh"}),
                _random_pair, 1e-3),
     "shipped": (pretrained.load, _out_of_style_pair, 1e-2),
 }

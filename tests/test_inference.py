@@ -8,6 +8,7 @@ import jax
 import numpy as np
 import pytest
 
+from srh_jax.checkpoints import formats
 from srh_jax.data import transforms
 from srh_jax import inference
 from srh_jax.models import regression
@@ -18,15 +19,15 @@ OPTIONS = {"aggregation": "srh", "regression": "streaming"}
 
 
 def test_padded_size():
-  assert inference.padded_size(H, W) == (256, 256)
-  assert inference.padded_size(375, 1242) == (384, 1248)
-  assert inference.padded_size(256, 512) == (256, 512)
+  assert srhnet.padded_size(H, W) == (256, 256)
+  assert srhnet.padded_size(375, 1242) == (384, 1248)
+  assert srhnet.padded_size(256, 512) == (256, 512)
 
 
 def test_random_variables_have_the_model_s_layout():
   image = jax.ShapeDtypeStruct((1, 256, 256, 3), np.float32)
   shapes = jax.eval_shape(srhnet.SRHNet().init, jax.random.key(0), image, image)
-  variables = inference.random_variables(0)
+  variables = formats.random_variables(0)
   assert jax.tree.structure(variables) == jax.tree.structure(shapes)
   assert all(a.shape == b.shape and a.dtype == b.dtype
              for a, b in zip(jax.tree.leaves(variables), jax.tree.leaves(shapes)))
@@ -37,7 +38,7 @@ def test_random_variables_have_the_model_s_layout():
 
 
 def test_predict_pads_at_the_top_left_and_crops_back():
-  variables = inference.random_variables(0)
+  variables = formats.random_variables(0)
   rng = np.random.default_rng(0)
   left = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
   right = np.roll(left, -3, axis=1)
@@ -59,7 +60,7 @@ def test_predict_pads_at_the_top_left_and_crops_back():
 
 
 def test_bad_images_are_value_errors():
-  variables = inference.random_variables(0)
+  variables = formats.random_variables(0)
   image = np.zeros((H, W, 3), np.uint8)
   with pytest.raises(ValueError, match="differ in shape"):
     inference.predict(variables, image, image[:, :-1], max_disp=MAX_DISP)
@@ -68,7 +69,7 @@ def test_bad_images_are_value_errors():
 
 
 def test_predict_confidence_is_cropped_like_the_disparity():
-  variables = inference.random_variables(0)
+  variables = formats.random_variables(0)
   rng = np.random.default_rng(1)
   left = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
   right = np.roll(left, -3, axis=1)

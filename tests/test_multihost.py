@@ -24,10 +24,10 @@ import ml_collections
 import numpy as np
 import pytest
 
+from configs import default
 from srh_jax.checkpoints import formats
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
-from srh_jax.data import transforms
 from srh_jax.train import run_log
 from srh_jax.train import sharding
 import tiny_training
@@ -46,7 +46,7 @@ def test_each_process_loads_its_rows_of_the_one_process_batches():
   def batches(batch_size, shard_options, count=4):  # 4 batches of 2: two epochs
     iterator = pipeline.make_train_iterator(
         dataset, batch_size=batch_size, crop_size=(256, 256), seed=0,
-        augment=transforms.default_augment_config(), max_disp=16, shard_options=shard_options)
+        augment=default.get_config().data.augment, max_disp=16, shard_options=shard_options)
     return [next(iterator) for _ in range(count)]
   one = batches(2, None)
   # What train.loop's ShardByJaxProcess is in process p of 2.

@@ -4,10 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
+from configs import default
 from srh_jax.data import datasets
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
-from srh_jax.data import transforms
 
 
 class _IndexedDataset:
@@ -31,7 +31,7 @@ class _IndexedDataset:
 
 
 def _all_augmentations():
-  config = transforms.default_augment_config()
+  config = default.get_config().data.augment
   config.update(photometric=True, occlusion=True, scaling=True)
   return config
 
@@ -48,7 +48,7 @@ def test_batch_shapes_dtypes_and_standardisation():
                                     batch_size=2,
                                     crop_size=(24, 32),
                                     seed=1,
-                                    augment=transforms.default_augment_config(),
+                                    augment=default.get_config().data.augment,
                                     num_workers=0,
                                     max_disp=8)
   batch = next(it)
@@ -68,7 +68,7 @@ def test_every_epoch_is_a_new_permutation():
                                     batch_size=2,
                                     crop_size=(16, 16),
                                     seed=3,
-                                    augment=transforms.default_augment_config(),
+                                    augment=default.get_config().data.augment,
                                     num_workers=0,
                                     max_disp=100)
   order = [int(i) for _ in range(6) for i in next(it)["disparity"][:, 0, 0]]
@@ -120,7 +120,7 @@ def test_empty_dataset_is_an_error():
                                  batch_size=1,
                                  crop_size=(8, 8),
                                  seed=0,
-                                 augment=transforms.default_augment_config())
+                                 augment=default.get_config().data.augment)
 
 
 def test_files_on_disk_through_the_pipeline(tmp_path):
@@ -133,7 +133,7 @@ def test_files_on_disk_through_the_pipeline(tmp_path):
     disparity = np.full((12, 20), 3.0, np.float32)
     disparity[0] = np.nan
     np.save(tmp_path / "disparity" / f"{i}.npy", disparity)
-  config = datasets.default_data_config()
+  config = default.get_config().data
   config.name, config.root = "folder", str(tmp_path)
   it = pipeline.make_train_iterator(datasets.build(config, "train"),
                                     batch_size=3,

@@ -17,11 +17,10 @@ import jax
 import numpy as np
 import pytest
 
+from configs import default
 from srh_jax.checkpoints import formats
 from srh_jax.data import pipeline
 from srh_jax.data import synthetic
-from srh_jax.data import transforms
-from srh_jax import inference
 from srh_jax.models import srhnet
 from srh_jax.train import loop as train_loop
 from srh_jax.train import step as train_step
@@ -224,11 +223,11 @@ def test_learning_rate_drops_at_the_configured_epoch():
 
 def test_distribution_loss_adds_its_weighted_kl_to_the_release_loss():
   model = srhnet.SRHNet(max_disp=16)
-  variables = inference.random_variables(max_disp=16)  # any variables do
+  variables = formats.random_variables(max_disp=16)  # any variables do
   dataset = synthetic.SyntheticDataset(seed=0, length=1, height=256, width=256, max_disp=16)
   batch = next(pipeline.make_train_iterator(
       dataset, batch_size=1, crop_size=(256, 256), seed=0,
-      augment=transforms.default_augment_config(), max_disp=16))
+      augment=default.get_config().data.augment, max_disp=16))
 
   def loss(weight):
     return jax.jit(lambda v: train_step.compute_loss(
@@ -258,18 +257,19 @@ def test_distribution_loss_adds_its_weighted_kl_to_the_release_loss():
 _TWO_DEVICE_SCRIPT = """
 import jax
 import numpy as np
-from srh_jax.data import pipeline, synthetic, transforms
-from srh_jax import inference
+from configs import default
+from srh_jax.checkpoints import formats
+from srh_jax.data import pipeline, synthetic
 from srh_jax.models import srhnet
 from srh_jax.train import sharding
 from srh_jax.train import step as train_step
 
 assert len(jax.devices()) == 2, jax.devices()
 model = srhnet.SRHNet(max_disp=16)
-variables = inference.random_variables(max_disp=16)  # any variables do
+variables = formats.random_variables(max_disp=16)  # any variables do
 dataset = synthetic.SyntheticDataset(seed=0, length=2, height=256, width=256, max_disp=16)
 batch = next(pipeline.make_train_iterator(dataset, batch_size=2, crop_size=(256, 256), seed=0,
-                                          augment=transforms.default_augment_config(), max_disp=16))
+                                          augment=default.get_config().data.augment, max_disp=16))
 losses = []
 for devices in (jax.devices()[:1], jax.devices()):
   mesh = sharding.make_mesh(devices)

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from configs import default
 from srh_jax.data import transforms
 
 
@@ -148,7 +149,7 @@ def test_random_scale_keeps_sparse_ground_truth_sparse():
 
 
 def test_symmetric_jitter_keeps_views_consistent_and_asymmetric_does_not():
-  config = transforms.default_augment_config()
+  config = default.get_config().data.augment
   image, _ = _pair()
   config.asymmetric_prob = 0.0
   left, right = transforms.photometric_jitter(image, image, np.random.default_rng(0), config)
@@ -160,7 +161,7 @@ def test_symmetric_jitter_keeps_views_consistent_and_asymmetric_does_not():
 
 
 def test_jitter_identity_settings_and_grey_invariance():
-  config = transforms.default_augment_config()
+  config = default.get_config().data.augment
   config.update(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, gamma=(1.0, 1.0))
   left, right = _pair()
   out_left, out_right = transforms.photometric_jitter(left, right, np.random.default_rng(0), config)
@@ -196,7 +197,7 @@ def test_occlude_right_paints_mean_colour_rectangle():
 
 @pytest.mark.parametrize("switch", ["none", "photometric", "occlusion", "scaling", "all"])
 def test_augment_shapes_and_determinism(switch):
-  config = transforms.default_augment_config()
+  config = default.get_config().data.augment
   for name in ("photometric", "occlusion", "scaling"):
     config[name] = switch in (name, "all")
   config.occlusion_prob = 1.0

@@ -17,7 +17,7 @@ The formats:
   folder they share.
 - A variables checkpoint (`save_variables`): a directory holding an orbax checkpoint of
   {"params", "batch_stats"} under `variables/` and the model fields that belong to the
-  weights (`MODEL_FIELDS`: max_disp at training, aggregation, the evaluation BatchNorm
+  weights (`WEIGHT_FIELDS`: max_disp at training, aggregation, the evaluation BatchNorm
   statistics) in `model.json`. The converted
   release weights take this form.
 - A weights file (`srh_jax.checkpoints.pretrained`): one .npz of the variables and model fields; the
@@ -28,31 +28,63 @@ The formats:
 
 import argparse
 import base64
+import functools
 import json
 import os
 import pickle
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
 from srh_jax.checkpoints import pretrained
 from srh_jax.checkpoints import pytorch
+from srh_jax.models import srhnet
 from srh_jax.train import sharding
 
 VARIABLES_SUBDIR = "variables"
 MODEL_FILE = "model.json"
 _FORMAT = "srh-jax variables"
-# Model fields a variables checkpoint records; the rest are run-time choices.
-MODEL_FIELDS = ("max_disp", "aggregation", "batch_norm")
+# The SRHNet fields that travel with the weights (the `model_config` of every format): the
+# training range, and the fields the weights fix. The other fields are run-time choices. A
+# field a checkpoint does not record has the release's value.
+WEIGHT_FIELDS = ("max_disp", "aggregation", "batch_norm")
+RELEASE_MODEL = {"max_disp": pytorch.RELEASE_MAX_DISP, "aggregation": "srh",
+                 "batch_norm": "running"}
 
 
 def model_options(model_config):
   """The `SRHNet` fields besides max_disp that weights fix: the aggregation and the
   evaluation BatchNorm statistics they were trained for (absent: the release's)."""
-  return {"aggregation": model_config.get("aggregation", "srh"),
-          "batch_norm": model_config.get("batch_norm", "running")}
+  return {field: model_config.get(field, RELEASE_MODEL[field]) for field in WEIGHT_FIELDS
+          if field != "max_disp"}
+
+
+def weight_fields(config):
+  """The `WEIGHT_FIELDS` a training config (a dict or ConfigDict) sets: its max_disp and
+  the fields of its model section."""
+  model_config = {field: config["model"][field] for field in WEIGHT_FIELDS
+                  if field in config.get("model", {})}
+  if "max_disp" in config:
+    model_config["max_disp"] = config["max_disp"]
+  return model_config
+
+
+def check_keep(keep):
+  """Raises ValueError unless `keep` (config.keep_checkpoints) is at least 1."""
+  if keep < 1:
+    raise ValueError(f"config.keep_checkpoints must be at least 1, got {keep}")
+
+
+def check_exists(path, name="checkpoint"):
+  """Raises FileNotFoundError, naming `name` (e.g. "config.init_checkpoint"), unless the
+  checkpoint path exists."""
+  if not os.path.exists(os.path.expanduser(os.fspath(path))):
+    raise FileNotFoundError(f"{name} {os.fspath(path)!r} does not exist; pass a training workdir "
+                            "(or its checkpoints or step folder), a variables checkpoint, a "
+                            "weights file (.npz) or a released .pth file")
 
 
 def _to_builtin(value):
@@ -88,8 +120,7 @@ class Checkpointer:
   """
 
   def __init__(self, directory, keep=3):
-    if keep < 1:
-      raise ValueError(f"config.keep_checkpoints must be at least 1, got {keep}")
+    check_keep(keep)
     self.directory = os.path.abspath(directory)
     options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
     self._manager = ocp.CheckpointManager(self.directory, options=options)
@@ -207,33 +238,21 @@ def _load_training_variables(path):
       partial_restore=True))
 
 
-def _training_model_config(path):
-  """The `MODEL_FIELDS` recorded in a training checkpoint's config item."""
-  config = load_config(path)
-  model_config = {}
-  if "max_disp" in config:
-    model_config["max_disp"] = config["max_disp"]
-  for field in ("aggregation", "batch_norm"):
-    if field in config.get("model", {}):
-      model_config[field] = config["model"][field]
-  return model_config
-
-
 def save_variables(path, variables, model_config, *, source="", overwrite=False):
   """Writes a variables checkpoint: `variables/` (orbax) and `model.json`.
 
   Args:
     path: directory to create.
     variables: {"params", "batch_stats"} trees of arrays.
-    model_config: the `MODEL_FIELDS` of the model the variables belong to.
+    model_config: the `WEIGHT_FIELDS` of the model the variables belong to.
     source: a note on where the variables came from, kept in model.json.
     overwrite: replace an existing variables checkpoint at path (other directories are
       never removed).
   """
   path = os.path.abspath(os.fspath(path))
-  unknown = sorted(set(model_config) - set(MODEL_FIELDS))
+  unknown = sorted(set(model_config) - set(WEIGHT_FIELDS))
   if unknown:
-    raise ValueError(f"model_config: unknown fields {unknown}; expected {MODEL_FIELDS}")
+    raise ValueError(f"model_config: unknown fields {unknown}; expected {WEIGHT_FIELDS}")
   if os.path.exists(path):
     if not overwrite:
       raise FileExistsError(f"{path} exists; choose another directory or pass overwrite "
@@ -268,7 +287,7 @@ def _load_torch(path):
     raise ValueError(f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {e}); pass "
                      "a released .pth file, a variables checkpoint or a training workdir") from e
   variables, _ = pytorch.convert_state_dict(state_dict)
-  return variables, {"max_disp": pytorch.RELEASE_MAX_DISP, "aggregation": "srh"}
+  return variables, {"max_disp": pytorch.RELEASE_MAX_DISP, "aggregation": RELEASE_MODEL["aggregation"]}
 
 
 def load_variables(path):
@@ -281,7 +300,7 @@ def load_variables(path):
       .pth file (converted on the fly; needs torch).
 
   Returns:
-    (variables {"params", "batch_stats"}, model_config: the `MODEL_FIELDS` recorded).
+    (variables {"params", "batch_stats"}, model_config: the `WEIGHT_FIELDS` recorded).
   """
   path = os.path.abspath(os.path.expanduser(os.fspath(path)))
   if os.path.isfile(path) and path.endswith(".npz"):
@@ -290,15 +309,46 @@ def load_variables(path):
     return _load_torch(path)
   if os.path.isfile(os.path.join(path, MODEL_FILE)):
     return _load_variables_checkpoint(path)
-  if not os.path.isdir(path):
-    raise FileNotFoundError(f"checkpoint {path} does not exist; pass a training workdir (or its "
-                            "checkpoints or step folder), a variables checkpoint or a .pth file")
+  check_exists(path)
   try:
     _resolve(path)
   except FileNotFoundError as e:
     raise FileNotFoundError(f"{path} is neither a variables checkpoint (no {MODEL_FILE}) nor a "
                             f"training checkpoint ({e})") from None
-  return _load_training_variables(path), _training_model_config(path)
+  return _load_training_variables(path), weight_fields(load_config(path))
+
+
+@functools.lru_cache(maxsize=4)
+def random_variables(seed=0, **model_options):
+  """Random variables in `SRHNet(**model_options)`'s layout, for timing and memory checks
+  (srh-predict --random_init).
+
+  Drawn directly from the tree's shapes (kernels normal with std 1/sqrt(fan_in), norm
+  scales near 1, running variances in [1, 2]) without tracing the model, so they take
+  seconds where `SRHNet().init` compiles the network; cached per arguments (the arrays are
+  immutable). Not the release's initialisation: train from `SRHNet().init`.
+
+  Returns:
+    {"params", "batch_stats"} of jax arrays.
+  """
+  image = jax.ShapeDtypeStruct((1, 256, 256, 3), jnp.float32)
+  shapes = jax.eval_shape(srhnet.SRHNet(**model_options).init, jax.random.key(0), image, image)
+  leaves, treedef = jax.tree_util.tree_flatten_with_path(shapes)
+  # numpy draws: jax.random would compile a kernel for every distinct shape.
+  rng = np.random.default_rng(seed)
+  values = []
+  for path, leaf in leaves:
+    name = path[-1].key
+    if name == "kernel":
+      value = rng.standard_normal(leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1]))
+    elif name == "var":
+      value = rng.uniform(1.0, 2.0, leaf.shape)
+    elif name == "scale":
+      value = 1.0 + 0.1 * rng.standard_normal(leaf.shape)
+    else:  # biases and running means
+      value = 0.1 * rng.standard_normal(leaf.shape)
+    values.append(jnp.asarray(value, leaf.dtype))
+  return jax.tree_util.tree_unflatten(treedef, values)
 
 
 def convert_torch_checkpoint(checkpoint_path, out_dir, *, max_disp=pytorch.RELEASE_MAX_DISP,
@@ -316,7 +366,7 @@ def convert_torch_checkpoint(checkpoint_path, out_dir, *, max_disp=pytorch.RELEA
   """
   variables, dropped = pytorch.convert_state_dict(
       pytorch.load_torch_checkpoint(checkpoint_path))
-  save_variables(out_dir, variables, {"max_disp": max_disp, "aggregation": "srh"},
+  save_variables(out_dir, variables, {"max_disp": max_disp, "aggregation": RELEASE_MODEL["aggregation"]},
                  source=f"converted from the PyTorch checkpoint {checkpoint_path}",
                  overwrite=overwrite)
   return variables, dropped

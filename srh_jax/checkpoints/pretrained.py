@@ -13,7 +13,7 @@ Packaging them from a training run (the recipe is configs/pretrain.py):
 
 Format: one .npz file holding every leaf of "params" and "batch_stats" under its '/'-joined
 path ("params/feature/firstconv_0/conv/kernel", ...) and "meta", a JSON string with the format
-name, the model fields (`formats.MODEL_FIELDS`) and the provenance.
+name, the model fields (`formats.WEIGHT_FIELDS`) and the provenance.
 """
 
 import json

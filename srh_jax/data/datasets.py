@@ -7,40 +7,22 @@ Every dataset is a sequence (len / [i]) of sample dicts:
   "focal_length" (px), "baseline" (mm), "doffs" (px) for Middlebury and ETH3D (from calib.txt).
 Samples without ground truth (benchmark test splits) have valid all False.
 
-`build(config.data, split)` makes one from the `data` section of the config; `default_data_config()`
-lists its fields with their defaults:
-  name: "synthetic", "sceneflow", "flyingthings_subset", "kitti2015", "kitti2012", "middlebury",
-    "eth3d" or "folder".
-  root: directory of the dataset ("" for synthetic). Accepted roots:
-    sceneflow: holds FlyingThings3D/, Driving/, Monkaa/ side by side, each with
-      frames_{cleanpass,finalpass}/ and disparity/ (flattened releases with
-      flyingthings3d_frames_cleanpass/, flyingthings3d_disparity/, ... also work).
-    flyingthings_subset: FlyingThings3D_subset/ or its parent.
-    kitti2015, kitti2012: the folder holding training/ (and testing/).
-    middlebury: MiddEval3/ or its parent (MiddEval3/training{Q,H,F}/<scene>/); for resolution
-      "full", the folder of the full-size 2014 <Scene>-perfect/ scenes.
-    eth3d: holds two_view_training/, two_view_training_gt/ (and two_view_test/).
-    folder: holds left/, right/ and optionally disparity/ (or <split>/left/, ...); images are
-      .png/.jpg, disparities .pfm/.png (KITTI encoding)/.npy with the image's file stem.
-  sceneflow_pass: "cleanpass" or "finalpass", for the train split (the release trains on clean).
-  sceneflow_eval_pass: pass for the val and test splits (the release evaluates on final).
-  sceneflow_val_size: val = this many FlyingThings3D TEST pairs, evenly spaced in sorted order
-    (0 = all of TEST). test = all 4,370 TEST pairs.
-  kitti_gt: "occ" (all pixels) or "noc" (non-occluded only) ground truth.
-  kitti_val_holdout: if True, train excludes the fixed validation ids (`folders.KITTI2015_VAL`
-    / `KITTI2012_VAL`, the split used in the literature); if False, train is all 200 (2015) /
-    194 (2012) training pairs, as for a benchmark submission.
-  middlebury_resolution: "Q", "H", "F" (MiddEval3) or "full" (2014 full-size, perfect calibration).
-  synthetic_seed, synthetic_length, synthetic_val_length, synthetic_height, synthetic_width,
-    synthetic_max_disp, synthetic_integer_disparity, synthetic_photometry, synthetic_noise_std:
-    see synthetic.generate; train, val, test and val_ood use seeds synthetic_seed + 0, 1, 2, 3;
-    val and val_ood have synthetic_val_length pairs.
-  augment: training augmentation switches (transforms.default_augment_config); the crop size and
-    batch size belong to the training config.
+`build(config.data, split)` makes one from the `data` section of the config (its fields and
+defaults: configs/default.py). The roots it accepts:
+  sceneflow: holds FlyingThings3D/, Driving/, Monkaa/ side by side, each with
+    frames_{cleanpass,finalpass}/ and disparity/ (flattened releases with
+    flyingthings3d_frames_cleanpass/, flyingthings3d_disparity/, ... also work).
+  flyingthings_subset: FlyingThings3D_subset/ or its parent.
+  kitti2015, kitti2012: the folder holding training/ (and testing/).
+  middlebury: MiddEval3/ or its parent (MiddEval3/training{Q,H,F}/<scene>/); for resolution
+    "full", the folder of the full-size 2014 <Scene>-perfect/ scenes.
+  eth3d: holds two_view_training/, two_view_training_gt/ (and two_view_test/).
+  folder: holds left/, right/ and optionally disparity/ (or <split>/left/, ...); images are
+    .png/.jpg, disparities .pfm/.png (KITTI encoding)/.npy with the image's file stem.
 
 Splits:
   synthetic: train, val and test in the training style; val_ood (synthetic only) in the held-out
-    style of synthetic.py (photographs, procedural textures and layouts that train never uses),
+    style of the synthetic generator (photographs, procedural textures and layouts that train never uses),
     validation that predicts transfer better than val does.
   sceneflow: train = FlyingThings3D TRAIN + Driving + Monkaa (35,454); val, test = FlyingThings3D
     TEST (see sceneflow_val_size). flyingthings_subset: train = train/, val and test = val/.
@@ -52,7 +34,7 @@ Splits:
 Evaluation iterates a dataset directly (see pipeline.py).
 
 Example:
-  config = datasets.default_data_config()
+  config = default.get_config().data   # configs/default.py
   config.name, config.root = "kitti2015", "/data/kitti2015"
   val = datasets.build(config, "val")   # 20 samples
 """
@@ -60,7 +42,6 @@ Example:
 import os
 
 from absl import logging
-import ml_collections
 import numpy as np
 
 from srh_jax.data import folders
@@ -73,35 +54,6 @@ NAMES = ("synthetic", "sceneflow", "flyingthings_subset", "kitti2015", "kitti201
 SPLITS = ("train", "val", "test")
 # The synthetic data's extra split: validation in the held-out style (synthetic.STYLES).
 SYNTHETIC_SPLITS = SPLITS + ("val_ood",)
-
-def default_data_config():
-  """The `data` section of the training config, with defaults (fields: see the module docstring).
-
-  Returns:
-    ml_collections.ConfigDict.
-  """
-  return ml_collections.ConfigDict({
-      "name": "synthetic",
-      "root": "",
-      "sceneflow_pass": "cleanpass",
-      "sceneflow_eval_pass": "finalpass",
-      "sceneflow_val_size": 400,
-      "kitti_gt": "occ",
-      "kitti_val_holdout": True,
-      "middlebury_resolution": "Q",
-      "synthetic_seed": 0,
-      "synthetic_length": 100_000,
-      "synthetic_val_length": 200,
-      "synthetic_height": 288,
-      "synthetic_width": 640,
-      "synthetic_max_disp": 192,
-      "synthetic_integer_disparity": False,
-      # View-dependent camera effects (exposure, gamma, colour, blur, noise, JPEG, highlights).
-      "synthetic_photometry": True,
-      "synthetic_noise_std": 2.0,
-      "augment": transforms.default_augment_config(),
-  })
-
 
 def load_entry(entry):
   """Reads the files of one entry into a sample dict (keys: see the module docstring)."""
@@ -167,7 +119,7 @@ def build(config, split):
   """Makes the dataset that the `data` config section describes.
 
   Args:
-    config: ConfigDict with the fields of `default_data_config()` (at least `name` and `root`).
+    config: the config's `data` section (configs/default.py; at least `name` and `root`).
     split: "train", "val" or "test"; for synthetic data also "val_ood".
 
   Returns:

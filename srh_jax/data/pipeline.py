@@ -31,7 +31,7 @@ class TrainTransform(grain.transforms.RandomMap):
 
   Args:
     crop_size: (h, w) of the output.
-    augment: mapping with the fields of `transforms.default_augment_config()`.
+    augment: mapping with the fields of the config's `data.augment` (configs/default.py).
     max_disp: pixels with ground truth >= max_disp are marked invalid (None keeps them).
   """
 
@@ -87,7 +87,7 @@ def make_train_iterator(dataset,
     batch_size: examples per batch (per process when sharded).
     crop_size: (h, w) of every example.
     seed: int in [0, 2**32): shuffling and augmentation seed.
-    augment: ConfigDict / mapping with the fields of `transforms.default_augment_config()`.
+    augment: ConfigDict / mapping with the fields of the config's `data.augment` (configs/default.py).
     num_workers: worker processes for loading and augmentation; 0 runs in this process.
     max_disp: ground truth >= max_disp is marked invalid (None: no limit).
     shard_options: grain.sharding.ShardOptions for multi-process training (e.g.

@@ -80,36 +80,6 @@ _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 _RGB_TO_YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
 
 
-def default_augment_config():
-  """Augmentation switches and ranges; everything off reproduces the release (random crop only).
-
-  Returns:
-    ml_collections.ConfigDict with fields:
-      photometric: colour jitter on/off; brightness, contrast, saturation: factors drawn from
-        [1 - x, 1 + x]; hue: shift drawn from [-x, x] as a fraction of the hue circle; gamma:
-        (low, high) exponent range; asymmetric_prob: probability that the two views get
-        independent jitter (otherwise identical).
-      occlusion: random occluding patch on the right image on/off; occlusion_prob: probability
-        per sample; occlusion_size: (low, high) side length in pixels.
-      scaling: random rescaling on/off; scale_log2: (low, high) range of log2 of the scale
-        (disparity is scaled with the image width).
-  """
-  return ml_collections.ConfigDict({
-      "photometric": False,
-      "brightness": 0.4,
-      "contrast": 0.4,
-      "saturation": 0.4,
-      "hue": 0.5 / np.pi,
-      "gamma": (0.8, 1.2),
-      "asymmetric_prob": 0.2,
-      "occlusion": False,
-      "occlusion_prob": 0.5,
-      "occlusion_size": (50, 100),
-      "scaling": False,
-      "scale_log2": (-0.2, 0.4),
-  })
-
-
 def random_crop(sample, crop_size, rng):
   """Crops every per-pixel array of a sample at one random position.
 
@@ -207,7 +177,7 @@ def photometric_jitter(left, right, rng, config):
     left, right: uint8 (H, W, 3) RGB images.
     rng: np.random.Generator.
     config: mapping with brightness, contrast, saturation, hue, gamma, asymmetric_prob (see
-      `default_augment_config`).
+      the config's `data.augment` in configs/default.py).
 
   Returns:
     (left, right) uint8 (H, W, 3).
@@ -254,7 +224,7 @@ def augment(sample, crop_size, rng, config):
     sample: dict as for `random_crop`.
     crop_size: (h, w) of the output.
     rng: np.random.Generator (e.g. one per sample from the pipeline).
-    config: mapping with the fields of `default_augment_config`.
+    config: mapping with the fields of the config's `data.augment` (configs/default.py).
 
   Returns:
     a new dict with (h, w, ...) per-pixel arrays; images stay uint8.

@@ -10,7 +10,6 @@ its top-level numbers are (config.eval_aggregate).
 """
 
 import csv
-import dataclasses
 import json
 import os
 
@@ -31,9 +30,6 @@ from srh_jax.train import run_log
 from srh_jax import visualize
 
 AGGREGATES = ("pooled", "mean_over_images")
-# config.model holds exactly these: `SRHNet(max_disp=config.max_disp, **config.model)`.
-_MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(srhnet.SRHNet)
-                      if f.name not in ("max_disp", "parent", "name"))
 
 
 def check_model_config(config):
@@ -43,11 +39,17 @@ def check_model_config(config):
   if config.eval_max_disp > 0:
     srhnet.check_max_disp(config.eval_max_disp, "config.eval_max_disp")
   eval_scale(config)
-  unknown = sorted(set(config.model) - set(_MODEL_FIELDS))
+  unknown = sorted(set(config.model) - set(srhnet.OPTION_FIELDS))
   if unknown:
     raise ValueError(f"config.model has unknown fields {unknown}: it holds SRHNet's fields "
-                     f"{_MODEL_FIELDS} (max_disp is config.max_disp)")
+                     f"{srhnet.OPTION_FIELDS} (max_disp is config.max_disp)")
   srhnet.SRHNet(**config.model).check_fields("config.model")
+
+
+def check_aggregate(aggregate):
+  """Raises ValueError unless `aggregate` (config.eval_aggregate) is one of `AGGREGATES`."""
+  if aggregate not in AGGREGATES:
+    raise ValueError(f"config.eval_aggregate must be one of {AGGREGATES}, got {aggregate!r}")
 
 
 def eval_max_disp(config):
@@ -129,8 +131,7 @@ def summarize(accumulator, *, dataset, split, max_disp, aggregate="pooled"):
     "pooled" and "mean_over_images", "sparsification" and "lr_check" where the predictions had
     them (`metrics.Accumulator.reliability`), and "protocol" describing masks and aggregation.
   """
-  if aggregate not in AGGREGATES:
-    raise ValueError(f"config.eval_aggregate must be one of {AGGREGATES}, got {aggregate!r}")
+  check_aggregate(aggregate)
   both = {"pooled": accumulator.pooled(), "mean_over_images": accumulator.mean_over_images()}
   summary = {"dataset": dataset, "split": split, "num_images": len(accumulator),
              "max_disp": int(max_disp)}
@@ -217,9 +218,8 @@ def evaluate_checkpoint(config, checkpoint, output_dir, *, baseline=None, num_im
       step = formats.training_step(checkpoint)
     except FileNotFoundError:
       step = None  # a variables checkpoint, a weights file or a .pth file
-    options = dict(config.model)
-    if "batch_norm" in model_config:  # weights trained for per-image statistics keep them
-      options["batch_norm"] = model_config["batch_norm"]
+    # The fields the weights record win (e.g. weights trained for per-image statistics).
+    options = dict(config.model, **{f: v for f, v in model_config.items() if f != "max_disp"})
     predict = network_predictor(variables, options, max_disp, reliability, lr_threshold,
                                 eval_scale(config))
     method = {"checkpoint": os.path.abspath(checkpoint), "checkpoint_step": step,

@@ -9,7 +9,7 @@ The file runs without this codebase, with jax alone:
   disparity = exported.call(left, right)  # uint8 (B, 375, 1242, 3) each -> float32 (B, 375, 1242)
 
 The exported function does what `srh_jax.predict` does: per-image standardisation, zero
-padding at the top and left to `inference.padded_size`, the network, and the crop back.
+padding at the top and left to `srhnet.padded_size`, the network, and the crop back.
 The batch size is symbolic; height, width and max_disp are fixed at export time.
 
 With --format onnx it writes an ONNX model of one (H, W, 3) pair for onnxruntime instead
@@ -25,7 +25,6 @@ from srh_jax.checkpoints import formats
 from srh_jax.checkpoints import pretrained
 from srh_jax.data import transforms
 from srh_jax.export import onnx as onnx_export
-from srh_jax import inference
 from srh_jax.models import srhnet
 
 
@@ -46,7 +45,7 @@ def evaluation_function(variables, height, width, max_disp, *, standardize=None,
   """
   srhnet.check_max_disp(max_disp)
   model = srhnet.SRHNet(max_disp=max_disp, **model_options)
-  padded_h, padded_w = inference.padded_size(height, width)
+  padded_h, padded_w = srhnet.padded_size(height, width)
   pad = ((0, 0), (padded_h - height, 0), (padded_w - width, 0), (0, 0))
 
   standardize = standardize or (lambda image: transforms.standardize(image, jnp))

@@ -10,11 +10,13 @@
                                                    log_prob=True, mutable=["batch_stats"])
 
 Inputs are (B, H, W, 3) per-image standardised images with H and W multiples of 16 and
-at least 256 (see `srh_jax.predict` for arbitrary uint8 images). The recurrent weights
+at least 256 (`SIZE_RULE`) (see `srh_jax.predict` for arbitrary uint8 images). The recurrent weights
 are shared over disparity, so variables trained at one `max_disp` serve any other.
 """
 
 from typing import Any
+
+import dataclasses
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -24,7 +26,20 @@ from srh_jax.models import features
 from srh_jax.models import regression
 from srh_jax.ops import conv
 
-AGGREGATIONS = ("srh", "stacked_gru", "cnn3d")
+# The aggregators: "srh" (the paper), "stacked_gru" and "cnn3d" (the two ablation baselines),
+# each with its step module, its number of disparity heads (training returns one disparity
+# per head, the last is the prediction) and the loss weight of each head: the release's
+# 0.4 / 1.2 for SRH-Net, PSMNet's 0.5 / 0.7 / 1.0 for the 3-D CNN.
+AGGREGATORS = {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep,
+               "cnn3d": aggregation.Hourglass3D}
+AGGREGATIONS = tuple(AGGREGATORS)
+NUM_HEADS = {"srh": 2, "stacked_gru": 1, "cnn3d": 3}
+LOSS_WEIGHTS = {"srh": (0.4, 1.2), "stacked_gru": (1.0,), "cnn3d": (0.5, 0.7, 1.0)}
+# The input grid: H and W multiples of SIZE_MULTIPLE and at least MIN_SIZE (the features'
+# 64-wide pooling window runs at 1/4 scale).
+SIZE_MULTIPLE = 16
+MIN_SIZE = 256
+SIZE_RULE = f"multiples of {SIZE_MULTIPLE} and at least {MIN_SIZE}"
 DTYPES = ("float32", "bfloat16")
 BATCH_NORMS = ("running", "per_image")  # evaluation statistics (features.STATISTICS)
 
@@ -37,6 +52,18 @@ def check_max_disp(max_disp, name="max_disp"):
                      f"scale), got {max_disp}; try {max(4, round(max_disp / 4) * 4)}")
 
 
+def supports_size(height, width):
+  """Whether the model runs on (height, width) images: both `SIZE_RULE`."""
+  return all(n % SIZE_MULTIPLE == 0 and n >= MIN_SIZE for n in (height, width))
+
+
+def padded_size(height, width):
+  """The smallest size the model runs at that holds (height, width): each rounded up to a
+  multiple of SIZE_MULTIPLE, and at least MIN_SIZE."""
+  up = lambda n: max(MIN_SIZE, -(-n // SIZE_MULTIPLE) * SIZE_MULTIPLE)
+  return up(height), up(width)
+
+
 def check_inputs(left_shape, right_shape):
   """Raises ValueError unless the model can run on images of these shapes."""
   if tuple(left_shape) != tuple(right_shape):
@@ -45,10 +72,10 @@ def check_inputs(left_shape, right_shape):
   if len(left_shape) != 4 or left_shape[-1] != 3:
     raise ValueError(f"expected images of shape (B, H, W, 3), got {tuple(left_shape)}")
   _, h, w, _ = left_shape
-  if h % 16 or w % 16 or h < 256 or w < 256:
+  if not supports_size(h, w):
     raise ValueError(
-        f"image size {h}x{w} is not supported: H and W must be multiples of 16 and at least "
-        "256 (the 64-wide pooling window of the features runs at 1/4 scale); pad the images "
+        f"image size {h}x{w} is not supported: H and W must be {SIZE_RULE} (the 64-wide "
+        "pooling window of the features runs at 1/4 scale); pad the images "
         "(srh_jax.predict does) and crop the disparity back")
 
 
@@ -105,8 +132,7 @@ class SRHNet(nn.Module):
     check_max_disp(self.max_disp, "SRHNet.max_disp")
     self._dtype = jnp.dtype(self.dtype)
     self.feature = features.FeatureExtractor(dtype=self._dtype, remat=self.remat_features)
-    self.aggregator = {"srh": aggregation.SRHStep, "stacked_gru": aggregation.StackedGRUStep,
-                       "cnn3d": aggregation.Hourglass3D}[self.aggregation](self._dtype)
+    self.aggregator = AGGREGATORS[self.aggregation](self._dtype)
 
   def __call__(self, left, right, train=False, confidence=False, log_prob=False):
     """Args:
@@ -163,3 +189,9 @@ class SRHNet(nn.Module):
     if log_prob:
       return disps, tuple(regression.log_prob(c, self.max_disp, h, w) for c in costs)
     return disps if train else disps[-1]
+
+
+# SRHNet's fields besides max_disp: what config.model holds, `SRHNet(max_disp=config.max_disp,
+# **config.model)`.
+OPTION_FIELDS = tuple(f.name for f in dataclasses.fields(SRHNet)
+                      if f.name not in ("max_disp", "parent", "name"))

@@ -40,29 +40,27 @@ from srh_jax.checkpoints import formats
 from srh_jax.data import datasets
 from srh_jax.data import pipeline
 from srh_jax.evaluation import loop as eval_loop
+from srh_jax.models import srhnet
 from srh_jax.train import host_memory
 from srh_jax.train import run_log
 from srh_jax.train import sharding
 from srh_jax.train import step as train_step
 
-NUM_HEADS = {"srh": 2, "stacked_gru": 1, "cnn3d": 3}
-
-
 def check_config(config):
   """Raises ValueError, naming the config field, for settings the training cannot run with."""
   eval_loop.check_model_config(config)
-  heads = NUM_HEADS[config.model.aggregation]
+  heads = srhnet.NUM_HEADS[config.model.aggregation]
   if len(config.loss_weights) != heads:
     raise ValueError(f"config.loss_weights = {tuple(config.loss_weights)} has "
                      f"{len(config.loss_weights)} entries but aggregation "
                      f"{config.model.aggregation!r} has {heads} heads; give one weight per head "
-                     "(e.g. (0.4, 1.2) for srh, (1.0,) for stacked_gru, (0.5, 0.7, 1.0) for cnn3d)")
+                     f"(e.g. {srhnet.LOSS_WEIGHTS[config.model.aggregation]})")
   if config.model.regression == "window":
     raise ValueError("config.model.regression = 'window' is for evaluation (evaluate.py, "
                      "srh-predict): train with 'streaming' or 'volume'")
-  if len(config.crop_size) != 2 or any(s % 16 or s < 256 for s in config.crop_size):
+  if len(config.crop_size) != 2 or not srhnet.supports_size(*config.crop_size):
     raise ValueError(f"config.crop_size = {tuple(config.crop_size)} must be (height, width), "
-                     "each a multiple of 16 and at least 256 (the model's smallest input)")
+                     f"{srhnet.SIZE_RULE} (the model's input grid)")
   if not config.distribution_loss_weight >= 0:
     raise ValueError("config.distribution_loss_weight must be 0 (the release's loss only) or "
                      f"positive, got {config.distribution_loss_weight}")
@@ -78,8 +76,7 @@ def check_config(config):
       raise ValueError(f"config.{field} must be positive, got {config[field]}")
   if not (math.isfinite(config.learning_rate) and config.learning_rate > 0):
     raise ValueError(f"config.learning_rate must be a positive number, got {config.learning_rate}")
-  if config.keep_checkpoints < 1:
-    raise ValueError(f"config.keep_checkpoints must be at least 1, got {config.keep_checkpoints}")
+  formats.check_keep(config.keep_checkpoints)
   splits = datasets.SYNTHETIC_SPLITS if config.data.name == "synthetic" else datasets.SPLITS
   for field, split in [("train_split", config.train_split), ("eval_split", config.eval_split)] + [
       ("extra_eval_splits", split) for split in config.extra_eval_splits]:
@@ -93,12 +90,9 @@ def check_config(config):
     for field in ("synthetic_length", "synthetic_val_length"):
       if config.data[field] <= 0:
         raise ValueError(f"config.data.{field} must be positive, got {config.data[field]}")
-  if config.init_checkpoint and not os.path.exists(os.path.expanduser(config.init_checkpoint)):
-    raise FileNotFoundError(f"config.init_checkpoint = {config.init_checkpoint!r} does not exist; "
-                            "give a training workdir, a variables checkpoint or a .pth file")
-  if config.eval_aggregate not in eval_loop.AGGREGATES:
-    raise ValueError(f"config.eval_aggregate must be one of {eval_loop.AGGREGATES}, got "
-                     f"{config.eval_aggregate!r}")
+  if config.init_checkpoint:
+    formats.check_exists(config.init_checkpoint, "config.init_checkpoint")
+  eval_loop.check_aggregate(config.eval_aggregate)
 
 
 def num_train_steps(config, steps_per_epoch):

@@ -228,7 +228,7 @@ def machine():
 
 def report_header(script, argv):
   """The first line of a report: the UTC time and the command, e.g.
-  "2026-12-18 14:04 UTC, `python benchmarks/val_lag.py --checkpoint=...`"."""
+  "2026-12-18 14:04 UTC, `python benchmarks/speed.py --checkpoint=...`"."""
   command = " ".join(["python", script] + list(argv if argv is not None else sys.argv[1:]))
   return f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, `{command}`"
 

@@ -111,8 +111,10 @@ def _top_level_imports(path):
   return found
 
 
-@pytest.mark.parametrize("folder, other", [("tests", "benchmarks"), ("benchmarks", "tests")])
-def test_tests_and_benchmarks_do_not_import_each_other(folder, other):
+@pytest.mark.parametrize("folder, other", [
+    ("tests", "benchmarks"), ("benchmarks", "tests"),
+    ("srh_jax", "studies"), ("tests", "studies"), ("benchmarks", "studies")])
+def test_tests_and_benchmarks_do_not_import_each_other_nor_the_studies(folder, other):
   importers = sorted(str(path.relative_to(ROOT)) for path in (ROOT / folder).rglob("*.py")
                      if other in _top_level_imports(path))
   assert importers == []

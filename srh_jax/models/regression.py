@@ -46,7 +46,7 @@ MODES = ("volume", "streaming", "window")
 WINDOW_RADIUS = 4
 CONFIDENCE_MEASURES = ("peak", "entropy", "std")
 # The measure `srh_jax.predict(..., confidence=True)` returns: the one whose sparsification AUC
-# was lowest on the out-of-style validation pairs (benchmarks/results/confidence_measures.md).
+# was lowest on the out-of-style validation pairs (studies/results/confidence_measures.md).
 DEFAULT_CONFIDENCE = "std"
 
 

@@ -1,6 +1,6 @@
 """A training run's curves as an image: training EPE and each evaluated split's EPE and bad-2.
 
-  PYTHONPATH=. python benchmarks/plot_run.py --workdir=RUN_WORKDIR --out=docs/pretrain_curves.png \
+  PYTHONPATH=. python studies/plot_run.py --workdir=RUN_WORKDIR --out=docs/pretrain_curves.png \
       [--baseline=val_ood:benchmarks/results/sgbm_pretrain_val_ood.json ...] [--step_offset=N]
 
 Reads the run's metrics.jsonl (training, logged every log_every_steps) and eval_metrics.jsonl

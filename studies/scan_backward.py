@@ -4,8 +4,8 @@ Times (median of 3 after compilation) the forward pass and the gradients (with r
 parameters, and to the features only) of the SRH sweep alone on random 1/4-scale features, with
 the scan as written (`--unroll 1`) or unrolled by XLA (`--unroll N`, N = --steps: no loop).
 
-  PYTHONPATH=. python benchmarks/scan_backward.py --remat none --steps 5 --size 64 --unroll 1
-  PYTHONPATH=. python benchmarks/scan_backward.py --remat none --steps 5 --size 64 --unroll 5
+  PYTHONPATH=. python studies/scan_backward.py --remat none --steps 5 --size 64 --unroll 1
+  PYTHONPATH=. python studies/scan_backward.py --remat none --steps 5 --size 64 --unroll 5
 """
 
 import argparse

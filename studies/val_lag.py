@@ -1,7 +1,7 @@
 """Why validation lags training: one checkpoint, the same pairs, scored as training and as evaluation.
 
-  PYTHONPATH=. python benchmarks/val_lag.py --checkpoint=RUN_WORKDIR [--num_images=16] \
-      [--out=benchmarks/results/val_lag.md]
+  PYTHONPATH=. python studies/val_lag.py --checkpoint=RUN_WORKDIR [--num_images=16] \
+      [--out=studies/results/val_lag.md]
 
 Training reports the EPE of its own batch: a random crop of a training pair, BatchNorm in
 training mode (the crop's own statistics at batch 1), the last head. Evaluation scores whole
@@ -99,7 +99,7 @@ def main(argv=None):
                         **{**config.model, "batch_norm": "running"})
   predictors = _predictors(model, variables)
   eval_split = args.split or config.eval_split
-  lines = [common.report_header("benchmarks/val_lag.py", argv), "",
+  lines = [common.report_header("studies/val_lag.py", argv), "",
            f"checkpoint step {step}, {config.data.name}, {args.num_images} pairs a split, crop "
            f"{tuple(config.crop_size)}, max_disp {config.max_disp}; EPE: mean over pairs +- "
            "standard error; bad-2 pooled", "",

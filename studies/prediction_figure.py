@@ -1,6 +1,6 @@
 """A prediction on a held-out procedural pair beside StereoSGBM's, as the README's figure.
 
-  PYTHONPATH=. python benchmarks/prediction_figure.py [--checkpoint=WEIGHTS] [--split=val_ood] \
+  PYTHONPATH=. python studies/prediction_figure.py [--checkpoint=WEIGHTS] [--split=val_ood] \
       [--index=0] [--out=docs/shipped_example.png]
 
 The network (by default the weights shipped with the package, evaluated with the model fields

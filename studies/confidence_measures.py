@@ -1,7 +1,7 @@
 """Which confidence measure ranks errors best: sparsification of EPE on held-out pairs.
 
-  PYTHONPATH=. python benchmarks/confidence_measures.py --checkpoint=RUN_WORKDIR \
-      [--split=val_ood] [--num_images=16] [--out=benchmarks/results/confidence_measures.md]
+  PYTHONPATH=. python studies/confidence_measures.py --checkpoint=RUN_WORKDIR \
+      [--split=val_ood] [--num_images=16] [--out=studies/results/confidence_measures.md]
 
 For each measure of `regression.CONFIDENCE_MEASURES` (one forward pass gives all three), and a
 random confidence for reference: the sparsification curve of EPE (pixels removed least
@@ -39,7 +39,7 @@ def main(argv=None):
   parser.add_argument("--split", default="val_ood")
   parser.add_argument("--num_images", type=int, default=16)
   parser.add_argument("--lr_threshold", type=float, default=1.0)
-  parser.add_argument("--out", default="benchmarks/results/confidence_measures.md")
+  parser.add_argument("--out", default="studies/results/confidence_measures.md")
   parser.add_argument("--figure", default="", help="PNG of the first pair (docs/...)")
   args = parser.parse_args(argv)
 
@@ -75,7 +75,7 @@ def main(argv=None):
 
   epe = accumulators[names[0]].pooled()["epe"]
   lr = accumulators[names[0]].reliability()["lr_check"]
-  lines = [common.report_header("benchmarks/confidence_measures.py", argv),
+  lines = [common.report_header("studies/confidence_measures.py", argv),
            "", f"checkpoint step {step}, {config.data.name}/{args.split}, {num_images} pairs, "
            f"max_disp {max_disp}, pooled over valid pixels with gt < {max_disp}; EPE of all "
            f"pixels {epe:.3f} px", "",

@@ -11,9 +11,9 @@ wall times, the medians and the paired ratios. The variants:
   onednn_memory  oneDNN's, memory-optimised scheduler (training as train.py runs it on CPU)
   onednn_memory_features  the same, with the feature extractor rematerialised (remat_features)
 
-  PYTHONPATH=. python benchmarks/ab.py --mode train --a memory --b onednn_memory --rounds 5
-  PYTHONPATH=. python benchmarks/ab.py --mode eval --a default --b onednn --rounds 8
-  PYTHONPATH=. python benchmarks/ab.py --mode eval --a default --b concurrency --rounds 8
+  PYTHONPATH=. python studies/ab.py --mode train --a memory --b onednn_memory --rounds 5
+  PYTHONPATH=. python studies/ab.py --mode eval --a default --b onednn --rounds 8
+  PYTHONPATH=. python studies/ab.py --mode eval --a default --b concurrency --rounds 8
 """
 
 import argparse

@@ -171,9 +171,9 @@ def markdown(records):
   return "\n".join(lines) + "\n"
 
 
-# The authors' PyTorch release on a 2-core machine of this kind (random weights, float32),
-# as quoted in issue 5: peak RSS in GB of evaluation (max_disp 192) by image size, and of a
-# training step at 256x512. Reference figures, not measured here.
+# The authors' PyTorch release on a 2-core machine of this kind (random weights, float32):
+# peak RSS in GB of evaluation (max_disp 192) by image size, and of a training step at
+# 256x512. Reference figures, not measured here (benchmarks/vs_release.py measures both sides).
 RELEASE_EVAL_RSS_GB = {"256x512": 0.70, "384x1248": 1.85}
 RELEASE_TRAIN_RSS_GB = {"256x512": 5.45}
 

@@ -1,6 +1,7 @@
-"""Parity with the authors' release at issue 14's setting: the same random weights on both sides.
+"""Parity with the authors' release: the same random weights on both sides.
 
-The release is tests/release_torch.py (its network in PyTorch, written from SPEC with its
+The release is srh_jax/checkpoints/release_torch.py (its network in PyTorch, written from
+docs/architecture.md with its
 state_dict keys), loaded strictly with a random state_dict (BatchNorm statistics included)
 that `pytorch.convert_state_dict` converts for ours. Rows, each ours against the
 release:
@@ -40,7 +41,7 @@ import srh_jax
 from srh_jax.checkpoints import release_torch
 from srh_jax.models import srhnet
 
-# The release's loss weights (SPEC, Training).
+# The release's loss weights (docs/architecture.md, Training).
 RELEASE_LOSS_WEIGHTS = srhnet.LOSS_WEIGHTS["srh"]
 # Their exact gradient is zero (a constant added to every cost cancels in the softmax).
 ZERO_GRADIENT = ("['aggregator']['head1']['conv']['bias']",

@@ -8,7 +8,6 @@ against the release is tests/test_release_parity.py; reading and writing .pth fi
 conversion's command line are tests/test_checkpoints.py.
 """
 
-import pathlib
 
 import flax.linen as nn
 import jax
@@ -23,8 +22,6 @@ from srh_jax.models import features
 from srh_jax.models import layers
 from srh_jax.models import srhnet
 
-SHARED_REFERENCE = (pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "reference"
-                    / "srhnet_pytorch_state_dict.txt")
 
 
 def _random_state_dict(seed=0):
@@ -49,11 +46,12 @@ def converted():
   return state_dict, variables, dropped
 
 
-def test_packaged_reference_is_the_shared_one():
-  if not SHARED_REFERENCE.is_file():
-    pytest.skip(f"{SHARED_REFERENCE} is not beside the repository")
-  packaged = (pathlib.Path(pytorch.__file__).parent / pytorch.REFERENCE)
-  assert packaged.read_text() == SHARED_REFERENCE.read_text()
+def test_reference_list_holds_the_release_s_parameters():
+  # docs/architecture.md: 4,700,514 parameters, the unused modules included; BatchNorm's
+  # running statistics and counters are buffers.
+  buffers = ("running_mean", "running_var", "num_batches_tracked")
+  shapes = pytorch.reference_shapes()
+  assert sum(int(np.prod(s)) for k, s in shapes.items() if not k.endswith(buffers)) == 4_700_514
 
 
 def test_tree_is_srhnets(converted):
@@ -62,7 +60,7 @@ def test_tree_is_srhnets(converted):
   expected = jax.eval_shape(srhnet.SRHNet().init, jax.random.key(0), image, image)
   assert jax.tree.structure(variables) == jax.tree.structure(expected)
   assert jax.tree.map(np.shape, variables) == jax.tree.map(lambda s: s.shape, expected)
-  # SPEC's counts of the release: used parameters, and the two unused modules.
+  # The release's counts (docs/architecture.md): used parameters, and the two unused modules.
   assert sum(v.size for v in jax.tree.leaves(variables["params"])) == 4_641_938
   assert dropped == {"conv_start": 5_136, "gru_f.conv_start": 53_440}
 
@@ -171,7 +169,7 @@ def test_conv_bn_relu(converted, torch_side):
 
 
 def _torch_gru(torch, cx, ch):
-  """The release's ConvGRU cell written from SPEC: one GroupNorm applied three times."""
+  """The release's ConvGRU cell written from docs/architecture.md: one GroupNorm applied three times."""
 
   class ConvGRUCell(torch.nn.Module):
 
@@ -202,7 +200,7 @@ def test_convgru_cell(converted, torch_side):
     _close(ours, _nhwc(cell(torch.from_numpy(_nchw(x)), torch.from_numpy(_nchw(h)))))
 
 
-# SPEC rows 9 and 16: cov_prob1 is applied to rem1 (our head1, the first training output),
+# Rows 9 and 16 of the aggregation step (docs/architecture.md): cov_prob1 is applied to rem1 (our head1, the first training output),
 # cov_prob to g (our head2, the evaluation output). tests/test_release_parity.py checks the
 # wiring through the whole network.
 @pytest.mark.parametrize("release, ours", [("cov_prob1", "head1"), ("cov_prob", "head2")])

@@ -1,7 +1,7 @@
 """Whole-network parity: converted release weights give the release's disparities and gradients.
 
-tests/release_torch.py is the released network in PyTorch, written from SPEC with the
-release's state_dict keys. It is loaded strictly with a random state_dict (BatchNorm
+srh_jax/checkpoints/release_torch.py is the released network in PyTorch, written from
+docs/architecture.md with the release's state_dict keys. It is loaded strictly with a random state_dict (BatchNorm
 statistics and affines random too), which `pytorch.convert_state_dict` converts;
 then both networks run on the same inputs, at the smallest sizes the model takes:
 - evaluation, through `srh_jax.predict` at 256x304 (no padding needed);
@@ -31,7 +31,7 @@ from srh_jax.models import srhnet
 
 MAX_DISP = 32
 TOLERANCE_PX = 0.01
-# The release's loss weights (SPEC, Training), written out here rather than read from the
+# The release's loss weights (docs/architecture.md, Training), written out here rather than read from the
 # config under test.
 RELEASE_LOSS_WEIGHTS = (0.4, 1.2)
 

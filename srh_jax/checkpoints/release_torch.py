@@ -1,8 +1,8 @@
 """The released SRH-Net as a PyTorch module, for the whole-network parity test.
 
-Written from ../shared/SPEC.md (the pipeline, the feature extractor, the ConvGRU cell and
+Written from docs/architecture.md (the pipeline, the feature extractor, the ConvGRU cell and
 the aggregation step's table, rows 1-16) with the module names of the release's state_dict
-(shared/reference/srhnet_pytorch_state_dict.txt), so `load_state_dict(strict=True)` takes a
+(srh_jax/checkpoints/reference/srhnet_pytorch_state_dict.txt), so `load_state_dict(strict=True)` takes a
 release checkpoint's keys as they are. Not the release's code, and independent of
 `srh_jax.checkpoints.pytorch`'s tables: the parity test converts this module's state_dict with
 the converter and compares the two networks end to end.
@@ -30,7 +30,7 @@ from srh_jax.train import losses
 
 
 def _convbn(in_channels, out_channels, kernel, stride=1, padding=1, dilation=1):
-  """SPEC's feature-extractor convolution: conv without bias, then BatchNorm (eps 1e-5).
+  """The feature extractor's convolution (docs/architecture.md): conv without bias, then BatchNorm (eps 1e-5).
 
   Keys: `0.weight` (the conv), `1.*` (the BatchNorm).
   """
@@ -66,7 +66,7 @@ def _layer(blocks, in_channels, out_channels, stride=1, dilation=1):
 
 
 class FeatureExtraction(nn.Module):
-  """PSMNet's features (SPEC table): (B, 3, H, W) -> (B, 32, H/4, W/4)."""
+  """PSMNet's features (docs/architecture.md): (B, 3, H, W) -> (B, 32, H/4, W/4)."""
 
   def __init__(self):
     super().__init__()
@@ -118,7 +118,7 @@ class Conv2x(nn.Module):
 
 
 class ConvGRUCell(nn.Module):
-  """SPEC's cell: one GroupNorm (Ch / 8 groups) applied to both gates and the candidate."""
+  """The released cell (docs/architecture.md): one GroupNorm (Ch / 8 groups) applied to both gates and the candidate."""
 
   def __init__(self, in_channels, hidden):
     super().__init__()
@@ -141,7 +141,7 @@ def _head():
 
 
 class Aggregation(nn.Module):
-  """The stacked recurrent hourglass, one disparity per step (SPEC rows 1-16)."""
+  """The stacked recurrent hourglass, one disparity per step (docs/architecture.md, rows 1-16)."""
 
   def __init__(self):
     super().__init__()

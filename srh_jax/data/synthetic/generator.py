@@ -1,6 +1,6 @@
 """Procedural synthetic stereo pairs with exact ground truth, so training runs without a dataset.
 
-Second generation (issue 15). A scene (layouts.py) is a far background, sometimes a side wall,
+A scene (layouts.py) is a far background, sometimes a side wall,
 often a ground plane receding to a horizon, and 6-25 objects (polygons, boxes, cuboids, poles,
 wires, fences, rings, frames, shapes with holes; shapes.py), each with its own left-view
 disparity field D(x, y): planes and curved surfaces. Textures (textures.py) are bundled

@@ -21,7 +21,7 @@ def get_config():
   config.model.aggregation = "srh"  # "srh", "stacked_gru" or "cnn3d"
   config.model.remat = "step"  # "none", "step" or "nested"
   # Also rematerialise the feature extractor's blocks: fewer buffer bytes for a little more
-  # time per step (one more forward of the features; measured in docs/benchmarks.md).
+  # time per step (one more forward of the features; measured in docs/performance.md).
   config.model.remat_features = True
   # "streaming" (the default) or "volume": the same soft-argmin (within 1e-3 px, and its
   # gradient), without the (D + 1) x H x W volume in evaluation or training.
@@ -124,7 +124,7 @@ def get_config():
   config.progress_bar = True
   # On CPU, compile the train step with XLA's memory-optimised scheduler: it keeps the
   # backward pass's recomputation and transposes from being hoisted into the forward
-  # (fewer buffer bytes; measured in docs/benchmarks.md).
+  # (fewer buffer bytes; measured in docs/performance.md).
   config.cpu_memory_scheduler = True
 
   # Multi-process training (srh_jax/train/sharding.py): call jax.distributed.initialize() with the

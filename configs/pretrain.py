@@ -7,7 +7,7 @@ textures on receding ground planes, walls, slanted and curved objects, thin stru
 holes, with view-dependent photometry). The smallest crop the model takes (256x256) at D = 64
 buys the most steps of a CPU budget; the recurrent weights are shared over disparity, so a
 larger test-time max_disp runs too. Float32: bfloat16 pays off only on CPUs with AMX; on
-CPUs without it a bfloat16 step is slower (docs/benchmarks.md). Validation runs on the
+CPUs without it a bfloat16 step is slower (docs/training.md, "The recipe"). Validation runs on the
 in-style val split and on the out-of-style val_ood split (photographs, textures and layouts that training never sees), the
 proxy for transfer to real cameras. The run resumes exactly from its workdir (keep it outside
 the work tree); stop and restart it as often as needed.
@@ -17,7 +17,7 @@ from configs import default
 
 # Optimizer steps of the whole recipe, and the steps after which the learning rate drops
 # tenfold (1e-3, 1e-4, 1e-5). The first drop comes where val_ood bad-2 stops improving at 1e-3
-# (flat within 1.3 points over steps 2750-3500; docs/benchmarks.md).
+# (flat within 1.3 points over steps 2750-3500; docs/training.md, "The weights' history").
 TRAIN_STEPS = 7000
 LR_DROP_STEPS = (3750, 6000)
 PAIRS = 100_000  # distinct training pairs (one epoch); more than the run draws
@@ -40,7 +40,7 @@ def get_config():
   config.model.remat_features = False
   # At batch 1 each view's BatchNorm statistics are its own: evaluate (and ship) with them.
   # With running averages instead, val_ood EPE is 7.80 px against 6.05 (step 500, 16 pairs;
-  # docs/benchmarks.md).
+  # docs/training.md, "Per-image BatchNorm statistics").
   config.model.batch_norm = "per_image"
   config.train_split = "train"
   config.eval_split = "val_ood"

@@ -6,7 +6,7 @@ The smallest input the model takes (256x256 crops), batch 1 and D = 32 keep a st
 the model allows. Pairs are rendered on the fly (256x320, disparities below 32), every one new,
 and 4 val pairs are evaluated at full resolution every 100 steps. At batch 1 the per-step loss
 is noisy; means over 50 steps and the evaluations show the learning (a measured run:
-docs/benchmarks.md).
+docs/training.md, "The synthetic default").
 """
 
 from configs import default

@@ -6,7 +6,7 @@
 XLA:CPU drops optimization barriers before scheduling, so its default scheduler may hoist a
 backward pass's rematerialised forward and its operand transposes (which need only primal
 values) into the forward pass, where they stay live; the memory-optimised scheduler does not
-(a 256x512 training step: 1.23 -> 0.75 GiB of buffers; docs/benchmarks.md).
+(a 256x512 training step: 1.23 -> 0.75 GiB of buffers; docs/performance.md).
 """
 
 import ctypes

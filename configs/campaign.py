@@ -5,9 +5,10 @@
 
 The campaign starts from the shipped weights of global step 5,000 (so its step s is global step
 5,000 + s) with a fresh Adam at 1e-3, the paper's rate, for most of its length, then drops it
-tenfold twice for sub-pixel precision. The run outlives machines through its portable state
-(campaign/README.md): the last checkpoint's parameters, BatchNorm statistics, Adam moments and
-data-iterator position in one file of the repository.
+tenfold twice for sub-pixel precision. The run outlives machines through its portable state,
+campaign/state.npz (`srh_jax.checkpoints.portable`; campaign/README.md): the last checkpoint's
+parameters, BatchNorm statistics, Adam's second moment, data-iterator position and logs in one
+file of the repository.
 """
 
 from configs import pretrain

@@ -36,11 +36,24 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
 
 def _scales(text):
-  """--scale's value: comma-separated factors -> tuple of floats."""
+  """--scale's value: comma-separated factors -> tuple of floats, or "auto"."""
+  if text == "auto":
+    return text
   try:
     return tuple(float(s) for s in text.split(","))
   except ValueError:
-    raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    raise argparse.ArgumentTypeError(f"expected comma-separated numbers or 'auto', got "
+                                     f"{text!r}") from None
+
+
+def _max_disp(text):
+  """--max_disp's value: an int, or "auto"."""
+  if text == "auto":
+    return text
+  try:
+    return int(text)
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected a multiple of 4 or 'auto', got {text!r}") from None
 
 
 def find_pairs(left, right):
@@ -87,7 +100,10 @@ def _parse_args(argv):
       epilog="Outputs go to OUT/NAME*, NAME the left image's path relative to the common folder "
       "of the left images, without extension. Depth and points are in the baseline's unit "
       "(millimetres for calib.txt). Pairs whose features are vertically offset by more than "
-      "1 px get a warning. The first pair of each size includes compilation time.")
+      "1 px get a warning, and so do disparity maps of which over "
+      f"{100 * geometry.SATURATION_SHARE:g} %% lies within {geometry.SATURATION_PX} px of "
+      "max_disp (clipped: raise --max_disp or add --scale auto). The first pair of each size "
+      "includes compilation time.")
   parser.add_argument("left", help="left image, folder of left images, or glob pattern")
   parser.add_argument("right", help="right image, folder of right images, or glob pattern")
   weights = parser.add_mutually_exclusive_group()
@@ -97,9 +113,13 @@ def _parse_args(argv):
                        "the weights shipped with the package (srh_jax.checkpoints.pretrained)")
   weights.add_argument("--random_init", type=int, metavar="SEED",
                        help="random weights: for timing and memory checks only")
-  parser.add_argument("--max_disp", type=int,
+  parser.add_argument("--max_disp", type=_max_disp,
                       help="disparity range at test time, a multiple of 4 (default: the "
-                      "checkpoint's training value, else 192); memory does not grow with it")
+                      "checkpoint's training value, else 192); memory does not grow with it. "
+                      "'auto': each pair's own range from its feature matches (their 99.5th "
+                      "percentile horizontal offset x 1.25 + 8 px, rounded up to a multiple of "
+                      "4, at least the checkpoint's training value), printed; a pair with too "
+                      "few matches is an error")
   parser.add_argument("--out", default=".", help="output folder (default: the current one)")
   parser.add_argument("--pfm", action="store_true", help="write NAME.pfm (disparity)")
   parser.add_argument("--png", action="store_true",
@@ -137,7 +157,9 @@ def _parse_args(argv):
                       help="resize the pair by this factor before the network and the disparity "
                       "back (default 1: the release's protocol; 1.5: finer matching at 2.25x the "
                       "time); several, comma-separated (e.g. 1,2): each pixel from the factor "
-                      "whose disparity distribution is narrowest")
+                      "whose disparity distribution is narrowest); 'auto': where max_disp is "
+                      f"over {inference.AUTO_SCALE_SLACK:g}x the checkpoint's training range, "
+                      "downscale the pair so that it fits that range (printed), else 1")
   args = parser.parse_args(argv)
   if args.color_scale not in ("pair", "folder"):
     try:
@@ -166,8 +188,8 @@ def _parse_args(argv):
   if not (math.isfinite(args.lr_threshold) and args.lr_threshold >= 0):
     parser.error(f"--lr_threshold must be a finite number >= 0, got {args.lr_threshold}")
   try:
-    inference.check_scale(args.scale, "--scale")
-    if args.max_disp is not None:
+    inference.check_scale(args.scale, "--scale", allow_auto=True)
+    if args.max_disp not in (None, "auto"):
       srhnet.check_max_disp(args.max_disp, "--max_disp")
   except ValueError as e:
     parser.error(str(e))
@@ -246,6 +268,29 @@ def _read_pair(left_path, right_path):
   return left, right
 
 
+def _check_png(args, max_disp):
+  """--png holds disparities below 256 px: ValueError for a larger integer max_disp."""
+  if args.png and max_disp != "auto" and max_disp >= 256:
+    raise ValueError(f"--png (KITTI 16-bit, d * 256) holds disparities below 256 px but max_disp "
+                     f"is {max_disp}; use --pfm or --npy")
+
+
+def _print_range(name, args, max_disp, scale, trained_max_disp):
+  """Says what --max_disp auto and --scale auto chose for the pair."""
+  found = []
+  if args.max_disp == "auto":
+    found.append(f"--max_disp auto: {max_disp} px from the pair's feature matches")
+  if args.scale == "auto":
+    factor = scale[0]
+    found.append(f"--scale auto: {factor:.3g}" + (
+        f" (the network runs the pair at {factor:.3g}x with max_disp "
+        f"{4 * math.ceil(max_disp * factor / 4)}, the weights' range {trained_max_disp})"
+        if factor != 1 else f" (max_disp {max_disp} within {inference.AUTO_SCALE_SLACK:g}x the "
+        f"weights' range {trained_max_disp})"))
+  if found:
+    print(f"{name}: " + "; ".join(found), flush=True)
+
+
 def main(argv=None):
   """Runs the command line (`srh-predict --help`); argv defaults to sys.argv[1:]."""
   args = _parse_args(argv)
@@ -253,12 +298,19 @@ def main(argv=None):
   calibrations = _calibrations(args, pairs)
   outputs = _outputs(args, pairs)
   variables, model_config = _load_weights(args)
-  max_disp = args.max_disp or model_config.get("max_disp", 192)
-  if args.png and max_disp >= 256:
-    raise ValueError(f"--png (KITTI 16-bit, d * 256) holds disparities below 256 px but max_disp "
-                     f"is {max_disp}; use --pfm or --npy")
-  for left_path, right_path, _ in pairs:  # every input checked before the model runs
-    _read_pair(left_path, right_path)
+  trained_max_disp = model_config.get("max_disp", 192)
+  max_disp_arg = args.max_disp or trained_max_disp
+  _check_png(args, max_disp_arg)
+  # Every input checked, and every "auto" range found, before the model runs.
+  ranges = {}
+  for left_path, right_path, name in pairs:
+    left, right = _read_pair(left_path, right_path)
+    try:
+      ranges[left_path] = inference.choose_range(left[None], right[None], max_disp_arg,
+                                                 args.scale, trained_max_disp)
+    except ValueError as e:
+      raise ValueError(f"{name}: {e}") from e
+    _check_png(args, ranges[left_path][0])
   # With a folder-wide colour scale the colour images wait for the last pair.
   folder_colors = {}
   seen_sizes = set()
@@ -267,7 +319,9 @@ def main(argv=None):
     geometry.warn_if_unrectified(left, right, name)
     h, w, _ = left.shape
     start = time.perf_counter()
-    options = dict(max_disp=max_disp, regression=args.regression, scale=args.scale,
+    max_disp, scale = ranges[left_path]
+    _print_range(name, args, max_disp, scale, trained_max_disp)
+    options = dict(max_disp=max_disp, regression=args.regression, scale=scale,
                    **formats.model_options(model_config))
     if args.confidence or args.min_confidence is not None or args.lr_check:
       checks = inference.predict_with_checks(
@@ -277,6 +331,7 @@ def main(argv=None):
     else:
       checks, disparity = {}, inference.predict(variables, left, right, **options)
     seconds = time.perf_counter() - start
+    geometry.warn_if_saturated(disparity, max_disp, name)
     size = srhnet.padded_size(h, w)
     note = "" if size in seen_sizes else " (first pair of this size: includes compilation)"
     seen_sizes.add(size)

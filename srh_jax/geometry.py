@@ -6,12 +6,30 @@ left-right consistency of two views' disparities, and a check that a pair is rec
   geometry.write_ply("scene.ply", points, colours)
   agree = geometry.lr_consistency(d_left, d_right, threshold=1.0)
   geometry.warn_if_unrectified(left_rgb, right_rgb, name)
+  max_disp = geometry.estimate_max_disp(left_rgb, right_rgb)       # the pair's own range
+  geometry.warn_if_saturated(disparity, max_disp, name)
+
+The range and the rectification check both start from the same sparse
+`matches` (ORB, Lowe's ratio test, one RANSAC fundamental matrix).
 """
 
+import math
 import warnings
 
 import cv2
 import numpy as np
+
+# `estimate_max_disp`: the upper percentile of the matches' horizontal offsets, and the
+# gain and margin on it. Sparse features miss parts of the nearest surfaces (weakly textured or
+# repetitive, or within ORB's 31 px of the border), so the margin is generous:
+# benchmarks/results/max_disp_auto.md measures how often the range still falls short.
+RANGE_PERCENTILE = 99.5
+RANGE_GAIN = 1.25
+RANGE_MARGIN = 8
+# `warn_if_saturated`: the share of pixels within SATURATION_PX of max_disp that warns. The
+# soft-argmin of a pixel whose disparity lies beyond the range lands just below max_disp.
+SATURATION_PX = 4
+SATURATION_SHARE = 0.02
 
 
 def depth_from_disparity(disparity, focal, baseline, doffs=0.0):
@@ -107,17 +125,18 @@ def lr_consistency(d_left, d_right, threshold=1.0):
     return inside & (np.abs(d_left - matched) <= threshold)
 
 
-def vertical_misalignment(left, right, min_matches=20):
-  """Median vertical offset of ORB feature matches between two views, in pixels.
+def matches(left, right, min_matches=20):
+  """ORB feature matches of two views that agree on one two-view geometry.
 
   Args:
     left, right: uint8 (H, W, 3) RGB images.
     min_matches: fewer matches than this (after the ratio test, and again after RANSAC) give
-      no estimate.
+      None.
 
   Returns:
-    float median |y_left - y_right| over the matches that pass the ratio test and agree on one
-    fundamental matrix, or None when fewer than min_matches do.
+    (points_left, points_right, fundamental): float32 (N, 2) (x, y) positions of the N
+    matches that pass Lowe's ratio test and agree, within 1 px, on one fundamental matrix
+    (float64 (3, 3), x_right^T F x_left = 0), or None when fewer than min_matches do.
   """
   # ORB finds no keypoint within its 31 px edge threshold, so a side under 63 px has none, and
   # below a few pixels its 8-level pyramid fails outright (cv2.error in resize).
@@ -134,16 +153,33 @@ def vertical_misalignment(left, right, min_matches=20):
   # the second), then only the matches consistent with one two-view geometry (a fundamental
   # matrix, by RANSAC within 1 px): wrong matches rarely agree on one.
   pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_l, desc_r, k=2)
-  matches = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.75 * p[1].distance]
-  if len(matches) < min_matches:
+  good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.75 * p[1].distance]
+  if len(good) < max(min_matches, 8):
     return None
-  points_l = np.float32([keys_l[m.queryIdx].pt for m in matches])
-  points_r = np.float32([keys_r[m.trainIdx].pt for m in matches])
-  _, inliers = cv2.findFundamentalMat(points_l, points_r, cv2.FM_RANSAC, 1.0, 0.999)
-  if inliers is None or inliers.sum() < min_matches:
+  points_l = np.float32([keys_l[m.queryIdx].pt for m in good])
+  points_r = np.float32([keys_r[m.trainIdx].pt for m in good])
+  fundamental, inliers = cv2.findFundamentalMat(points_l, points_r, cv2.FM_RANSAC, 1.0, 0.999)
+  if inliers is None or fundamental is None or inliers.sum() < min_matches:
     return None
   inliers = inliers.ravel().astype(bool)
-  return float(np.median(np.abs(points_l[inliers, 1] - points_r[inliers, 1])))
+  return points_l[inliers], points_r[inliers], fundamental[:3]
+
+
+def vertical_misalignment(left, right, min_matches=20):
+  """Median vertical offset of the pair's `matches`, in pixels.
+
+  Args:
+    left, right: uint8 (H, W, 3) RGB images.
+    min_matches: as for `matches`.
+
+  Returns:
+    float median |y_left - y_right| over the `matches`, or None when there are too few.
+  """
+  found = matches(left, right, min_matches)
+  if found is None:
+    return None
+  points_l, points_r, _ = found
+  return float(np.median(np.abs(points_l[:, 1] - points_r[:, 1])))
 
 
 def warn_if_unrectified(left, right, name, threshold=1.0):
@@ -154,3 +190,55 @@ def warn_if_unrectified(left, right, name, threshold=1.0):
         f"{name}: the pair looks unrectified: matched features have a median vertical offset "
         f"of {offset:.2f} px (> {threshold:g} px); SRH-Net searches along rows only, so rectify "
         "the images first", stacklevel=2)
+
+
+def _row_offsets(points_l, points_r, max_dy=1.0):
+  """Horizontal offsets x_left - x_right of the matches on one row (|dy| <= max_dy) and not
+  far negative: on a rectified pair, the others are wrong matches along repetitive textures."""
+  offsets = points_l[:, 0] - points_r[:, 0]
+  keep = (np.abs(points_l[:, 1] - points_r[:, 1]) <= max_dy) & (offsets >= -2)
+  return offsets[keep]
+
+
+def estimate_max_disp(left, right, *, at_least=4, min_matches=20):
+  """The disparity range of a rectified pair from its sparse `matches`.
+
+  The RANGE_PERCENTILE-th percentile of the horizontal offsets x_left - x_right of the matches
+  on one row, times RANGE_GAIN plus RANGE_MARGIN px, rounded up to a multiple of 4.
+
+  Args:
+    left, right: uint8 (H, W, 3) RGB images of a rectified pair.
+    at_least: the smallest range returned (e.g. the weights' training range).
+    min_matches: fewer matches than this on one row raise.
+
+  Returns:
+    int, a multiple of 4, >= at_least.
+
+  Raises:
+    ValueError: too few matches (flat or repetitive images, or an unrectified pair).
+  """
+  found = matches(left, right, min_matches)
+  offsets = np.zeros(0) if found is None else _row_offsets(found[0], found[1])
+  if len(offsets) < min_matches:
+    raise ValueError(f"--max_disp auto: only {len(offsets)} feature matches between the views "
+                     f"lie on one row (needs {min_matches}), too few to find the disparity range; "
+                     "give it explicitly, e.g. --max_disp 192")
+  top = max(float(np.percentile(offsets, RANGE_PERCENTILE)), 0.0)
+  return max(int(at_least), 4 * math.ceil((RANGE_GAIN * top + RANGE_MARGIN) / 4))
+
+
+def saturated_share(disparity, max_disp, within=SATURATION_PX):
+  """The share of pixels whose disparity lies within `within` px of max_disp (or above)."""
+  return float(np.mean(np.asarray(disparity) >= max_disp - within))
+
+
+def warn_if_saturated(disparity, max_disp, name, share=SATURATION_SHARE):
+  """Warns when more than `share` of the pixels lie within SATURATION_PX of max_disp: the
+  scene's disparities likely go beyond the range, and those pixels are clipped."""
+  found = saturated_share(disparity, max_disp)
+  if found > share:
+    warnings.warn(
+        f"{name}: {100 * found:.1f} % of the pixels lie within {SATURATION_PX} px of max_disp "
+        f"{max_disp}: the scene's disparities likely exceed the range and are clipped; raise "
+        "--max_disp (or --max_disp auto), or add --scale auto to downscale the pair",
+        stacklevel=2)

@@ -5,6 +5,9 @@
   disparity, confidence = srh_jax.predict(variables, left, right, confidence=True)
   d_right = inference.right_disparity(variables, left, right)      # for geometry.lr_consistency
   out = inference.predict_with_checks(variables, left, right, lr_threshold=1.0)   # both
+  # The range from the pair's own feature matches, downscaled to the weights' range if far over:
+  disparity = srh_jax.predict(variables, left, right, max_disp="auto", scale="auto",
+                              trained_max_disp=model_config["max_disp"])
 
 The command line around it (`srh-predict`, `python -m srh_jax.cli`) is srh_jax/cli.py; depth
 and point clouds are srh_jax/geometry.py.
@@ -46,10 +49,17 @@ def _jitted_apply(confidence=False, **model_options):
                                                             confidence=confidence))
 
 
-def check_scale(scale, name="scale"):
-  """`predict`'s test-time resize factors (a number or a sequence) as a tuple; raises
-  ValueError, naming `name` (e.g. "--scale"), unless there is at least one and each is a
-  finite number above 0."""
+# scale="auto" downscales a pair only where its range is over AUTO_SCALE_SLACK times the
+# weights' training range (benchmarks/results/scale_auto.md measures what it costs and gains).
+AUTO_SCALE_SLACK = 1.5
+
+
+def check_scale(scale, name="scale", allow_auto=False):
+  """`predict`'s test-time resize factors (a number or a sequence) as a tuple (or, with
+  allow_auto, "auto"); raises ValueError, naming `name` (e.g. "--scale"), unless there is at
+  least one and each is a finite number above 0."""
+  if allow_auto and isinstance(scale, str) and scale == "auto":
+    return scale
   scales = tuple(np.atleast_1d(scale).tolist())
   if not (scales and all(isinstance(s, (int, float)) and math.isfinite(s) and s > 0
                          for s in scales)):
@@ -64,8 +74,40 @@ def _std_in_pixels(confidence, factor):
   return 1 / (1 + (1 / confidence - 1) / factor)
 
 
+def choose_range(left, right, max_disp, scale, trained_max_disp=None):
+  """`predict`'s max_disp and scale with "auto" resolved.
+
+  Args:
+    left, right: uint8 (B, H, W, 3) pairs.
+    max_disp: a multiple of 4, or "auto": `geometry.estimate_max_disp` of each pair (the
+      largest over the batch), at least trained_max_disp where given.
+    scale: a factor, a sequence of factors, or "auto": trained_max_disp / max_disp where
+      max_disp is over AUTO_SCALE_SLACK * trained_max_disp (the network then runs with the
+      weights' range), else 1.
+    trained_max_disp: the weights' training range (`model_config["max_disp"]`), or None.
+
+  Returns:
+    (max_disp int, scales tuple of floats).
+
+  Raises:
+    ValueError: too few matches for max_disp="auto"; scale="auto" without trained_max_disp.
+  """
+  if isinstance(max_disp, str):
+    if max_disp != "auto":
+      raise ValueError(f"max_disp must be a multiple of 4 or 'auto', got {max_disp!r}")
+    max_disp = max(geometry.estimate_max_disp(l, r, at_least=trained_max_disp or 4)
+                   for l, r in zip(left, right))
+  if isinstance(scale, str) and scale == "auto":
+    if trained_max_disp is None:
+      raise ValueError("scale='auto' (--scale auto) needs the weights' training range: pass "
+                       "trained_max_disp=model_config['max_disp']")
+    over = max_disp > AUTO_SCALE_SLACK * trained_max_disp
+    scale = trained_max_disp / max_disp if over else 1.0
+  return int(max_disp), check_scale(scale, "predict: scale")
+
+
 def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0,
-            **model_options):
+            trained_max_disp=None, **model_options):
   """Disparity of the left view for uint8 image pairs of any size.
 
   Each image is standardised per channel (as the release does), zero-padded at the top
@@ -77,7 +119,8 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
   Args:
     variables: the model variables ({"params", "batch_stats"}).
     left, right: uint8 images (H, W), (H, W, 1|3) or (B, H, W, 1|3), the same shape.
-    max_disp: disparity range at test time (a multiple of 4; need not match training).
+    max_disp: disparity range at test time (a multiple of 4; need not match training), or
+      "auto": found from the pair's feature matches (`choose_range`).
     confidence: False; True for the per-pixel confidence `regression.DEFAULT_CONFIDENCE`
       too; a measure of `regression.CONFIDENCE_MEASURES` ("peak", "entropy", "std"); or
       "all" for a dict of every measure.
@@ -85,7 +128,10 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
       the scene more finely, at scale^2 the compute (benchmarks/results/test_time.md). A
       sequence of factors runs the network at each, and each pixel takes the disparity (and
       confidences) of the factor whose distribution is narrowest (the smallest standard
-      deviation in this image's pixels), e.g. (1, 1.5) for the shipped weights.
+      deviation in this image's pixels), e.g. (1, 1.5) for the shipped weights. "auto":
+      downscaled so that the range fits trained_max_disp where it is far over it
+      (`choose_range`).
+    trained_max_disp: the weights' training range, for the "auto"s (`model_config["max_disp"]`).
     **model_options: further `SRHNet` fields (aggregation, regression, dtype, ...).
 
   Returns:
@@ -97,11 +143,12 @@ def predict(variables, left, right, *, max_disp=192, confidence=False, scale=1.0
   if measure and measure not in regression.CONFIDENCE_MEASURES + ("all",):
     raise ValueError(f"predict: confidence must be True, False, 'all' or one of "
                      f"{regression.CONFIDENCE_MEASURES}, got {confidence!r}")
-  scales = check_scale(scale, "predict: scale")
+  check_scale(scale, "predict: scale", allow_auto=True)
   left, batched = _as_batch(left, "left")
   right, _ = _as_batch(right, "right")
   if left.shape != right.shape:
     raise ValueError(f"left and right images differ in shape: {left.shape} vs {right.shape}")
+  max_disp, scales = choose_range(left, right, max_disp, scale, trained_max_disp)
   # Several scales need every pass's "std" confidence to pick between them.
   with_measures = bool(measure) or len(scales) > 1
   runs = [_at_scale(variables, left, right, s, max_disp, with_measures, model_options)

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
+from srh_jax.checkpoints import formats
 from srh_jax import cli
 from srh_jax.data import readers
 from srh_jax import visualize
@@ -208,3 +209,26 @@ def test_confidence_and_lr_check_outputs_filter_depth_and_points(tmp_path, capsy
       _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--confidence", "--focal", 1,
             "--baseline", 1] + bad)
     assert re.search(message, capsys.readouterr().err)
+
+
+def test_max_disp_auto(tmp_path, capsys):
+  formats.save_variables(tmp_path / "ckpt", formats.random_variables(0),
+                         {"max_disp": MAX_DISP, "aggregation": "srh"})
+  left, right = _pair(2)
+  _write_rgb(tmp_path / "in/left.png", left)
+  _write_rgb(tmp_path / "in/right.png", right)
+  cli.main([str(tmp_path / "in/left.png"), str(tmp_path / "in/right.png"), "--checkpoint",
+            str(tmp_path / "ckpt"), "--max_disp", "auto", "--scale", "auto", "--npy", "--out",
+            str(tmp_path / "out")])
+  # Matches 3 px apart: 3 x 1.25 + 8 -> 12, raised to the weights' 16; 16 needs no downscaling.
+  out = capsys.readouterr().out
+  assert "left: --max_disp auto: 16 px from the pair's feature matches; --scale auto: 1 " in out
+  assert f"left: {W}x{H}, max_disp 16, " in out
+  flat = np.full((H, W, 3), 128, np.uint8)
+  _write_rgb(tmp_path / "in/flat.png", flat)
+  with pytest.raises(ValueError, match=r"^flat: --max_disp auto: only 0 .*--max_disp 192$"):
+    cli.main([str(tmp_path / "in/flat.png"), str(tmp_path / "in/flat.png"), "--random_init", "0",
+              "--max_disp", "auto", "--npy", "--out", str(tmp_path / "out")])
+  with pytest.raises(SystemExit):
+    _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--scale", "big", "--npy"])
+  assert "expected comma-separated numbers or 'auto'" in capsys.readouterr().err

@@ -105,3 +105,42 @@ def test_warn_if_unrectified():
     geometry.warn_if_unrectified(*texture_pair(1, H, W), "pair7")
     flat = np.full((H, W, 3), 128, np.uint8)
     geometry.warn_if_unrectified(flat, flat, "flat")  # too few matches: quiet
+
+
+def test_estimate_max_disp_of_a_known_shift():
+  # right(x) = left(x + 30): every match is 30 px apart, so the range is 30 x 1.25 + 8 = 45.5
+  # rounded up to 48, and never below at_least.
+  left, right = texture_pair(2, H, W, dx=30)
+  assert geometry.estimate_max_disp(left, right) == 48
+  assert geometry.estimate_max_disp(left, right, at_least=64) == 64
+  flat = np.full((H, W, 3), 128, np.uint8)
+  with pytest.raises(ValueError, match=r"--max_disp auto: only 0 feature matches.*--max_disp"):
+    geometry.estimate_max_disp(flat, flat)
+
+
+@pytest.mark.parametrize("style, seed, index, max_disp", [
+    ("out_of_style", 3, 2, 96), ("train", 1, 1, 160)])
+def test_estimate_max_disp_covers_procedural_pairs(style, seed, index, max_disp):
+  """Pairs whose nearest surfaces are textured: the range found covers the true disparities
+  and is at most the margin's worth above their maximum."""
+  pair = synthetic.generate(seed, index, 368, 640, max_disp, style=style,
+                            photometry_effects=False)
+  found = geometry.estimate_max_disp(pair["left"], pair["right"])
+  top = float(pair["disparity"].max())
+  assert np.mean(pair["disparity"] > found) < 0.005
+  assert found <= 1.25 * top + 8 + 4
+
+
+def test_warn_if_saturated():
+  disparity = np.linspace(0, 50, H * W).reshape(H, W).astype(np.float32)
+  disparity.flat[:int(0.05 * H * W)] = 63.4  # 5 % clipped just below max_disp 64
+  assert geometry.saturated_share(disparity, 64) == pytest.approx(0.05, abs=1 / (H * W))
+  with pytest.warns(UserWarning, match=r"p1: 5\.0 % .* max_disp 64.*--max_disp.*--scale auto"):
+    geometry.warn_if_saturated(disparity, 64, "p1")
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")
+    geometry.warn_if_saturated(disparity, 80, "p1")  # 63.4 is 16.6 px below 80
+    disparity.flat[:int(0.05 * H * W)] = 10.0
+    geometry.warn_if_saturated(disparity, 53.5, "p1")  # the ramp's top 0.5 px: 1 %
+  with pytest.warns(UserWarning, match=r"4\.0 %"):
+    geometry.warn_if_saturated(disparity, 52, "p1")  # the ramp's top 2 px of 50: 4 %

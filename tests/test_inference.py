@@ -13,6 +13,7 @@ from srh_jax.data import transforms
 from srh_jax import inference
 from srh_jax.models import regression
 from srh_jax.models import srhnet
+import test_geometry
 
 H, W, MAX_DISP = 200, 250, 16
 OPTIONS = {"aggregation": "srh", "regression": "streaming"}
@@ -203,3 +204,19 @@ def test_several_scales_take_each_pixel_from_the_narrowest_distribution(monkeypa
                                 disparity)
   with pytest.raises(ValueError, match=r"got \(1, nan\)"):
     inference.predict(None, image, image, max_disp=8, scale=(1, float("nan")))
+
+
+def test_choose_range_auto():
+  left, right = test_geometry.texture_pair(2, H, W, dx=30)
+  pair = left[None], right[None]
+  # 30 px matches: 30 x 1.25 + 8 rounded up to 48; at least the weights' 64.
+  assert inference.choose_range(*pair, "auto", 1.0) == (48, (1.0,))
+  assert inference.choose_range(*pair, "auto", 1.0, trained_max_disp=64) == (64, (1.0,))
+  # scale="auto": 192 is over 1.5 x 64, so the pair runs at 64 / 192; 96 is not.
+  assert inference.choose_range(*pair, 192, "auto", trained_max_disp=64) == (192, (1 / 3,))
+  assert inference.choose_range(*pair, 96, "auto", trained_max_disp=64) == (96, (1.0,))
+  with pytest.raises(ValueError, match="needs the weights' training range"):
+    inference.choose_range(*pair, 192, "auto")
+  flat = np.full((1, H, W, 3), 128, np.uint8)
+  with pytest.raises(ValueError, match="--max_disp auto: only 0 feature matches"):
+    inference.predict(formats.random_variables(0), flat, flat, max_disp="auto")

@@ -69,7 +69,7 @@ CASES = {
 
 @needs_onnx
 @pytest.mark.parametrize("weights", sorted(CASES))
-def test_onnx_matches_predict(tmp_path, capsys, weights):
+def test_onnx_matches_predict(tmp_path, capfd, weights):
   import onnx  # pylint: disable=import-outside-toplevel
   import onnxruntime  # pylint: disable=import-outside-toplevel
   if weights == "shipped" and not pretrained.WEIGHTS.exists():
@@ -80,13 +80,25 @@ def test_onnx_matches_predict(tmp_path, capsys, weights):
   out = tmp_path / "srhnet.onnx"
   stablehlo.main([str(out), "--format", "onnx", "--checkpoint", str(tmp_path / "ckpt"),
                "--height", str(H), "--width", str(W), "--max_disp", str(MAX_DISP)])
-  assert f"({H}, {W}, 3) -> disparity ({H}, {W})" in capsys.readouterr().out
+  assert f"({H}, {W}, 3) -> disparity ({H}, {W})" in capfd.readouterr().out
   # The disparity sweep stays one loop (unrolled, the file would grow with max_disp).
   assert [node.op_type for node in onnx.load(out).graph.node].count("Loop") == 1
 
+  # The file is valid and its shapes consistent by ONNX's own checks, strict mode.
+  loaded = onnx.load(out)
+  onnx.checker.check_model(loaded, full_check=True)
+  onnx.shape_inference.infer_shapes(loaded, check_type=True, strict_mode=True)
+
+  # Loading it logs no warning or error (onnxruntime writes its log to the stderr descriptor):
+  # no "Removing initializer ... not used by any node", no "Error merging shape info".
+  capfd.readouterr()
   options = onnxruntime.SessionOptions()
-  options.log_severity_level = 3  # no warnings about initialisers it prunes
+  options.log_severity_level = 1  # info and above
   session = onnxruntime.InferenceSession(str(out), options, providers=["CPUExecutionProvider"])
+  log = capfd.readouterr().err
+  assert "[I:onnxruntime" in log  # the log is captured at all
+  assert not [line for line in log.splitlines() if "[W:onnxruntime" in line or
+              "[E:onnxruntime" in line], log[:2000]
   assert [(i.name, i.shape, i.type) for i in session.get_inputs()] == [
       ("left", [H, W, 3], "tensor(uint8)"), ("right", [H, W, 3], "tensor(uint8)")]
   assert [(o.name, o.shape, o.type) for o in session.get_outputs()] == [

@@ -137,12 +137,59 @@ def convert(fn, height, width):
   for logger in loggers:
     logger.setLevel(logging.ERROR)
   try:
-    return jax2onnx.to_onnx(lambda left, right: _inline(closed, left, right)[0],
-                            [image, image], model_name="srhnet",
-                            input_names=["left", "right"], output_names=["disparity"])
+    model = jax2onnx.to_onnx(lambda left, right: _inline(closed, left, right)[0],
+                             [image, image], model_name="srhnet",
+                             input_names=["left", "right"], output_names=["disparity"])
   finally:
     for logger, level in zip(loggers, levels):
       logger.setLevel(level)
+  return clean(model)
+
+
+def _subgraphs(node):
+  """The graphs a node's attributes hold (a Loop's body, an If's branches)."""
+  for attribute in node.attribute:
+    if attribute.HasField("g"):
+      yield attribute.g
+    yield from attribute.graphs
+
+
+def _read_names(graph):
+  """Every name a node of the graph or of its subgraphs reads, and the graph's outputs."""
+  names = {output.name for output in graph.output}
+  for node in graph.node:
+    names.update(node.input)
+    for subgraph in _subgraphs(node):
+      names |= _read_names(subgraph)
+  return names
+
+
+def clean(model):
+  """Removes from an `onnx.ModelProto`, in place, what onnxruntime warns about on loading.
+
+  jax2onnx keeps every weight and constant it traced as an initializer, read or not
+  (onnxruntime logs "Removing initializer ... It is not used by any node" for each), and
+  declares intermediate shapes (`value_info`) that disagree with the shapes ONNX's own
+  inference derives for a few broadcasts inside the disparity loop ("Error merging shape
+  info"). The unread initializers go, in the graph and in every subgraph (a name a subgraph
+  reads from the outer scope counts as read), and so does every `value_info`: the shapes are
+  inferred again from the inputs and the operators, by onnxruntime and `onnx.shape_inference`.
+
+  Returns:
+    the model.
+  """
+  def prune(graph):
+    read = _read_names(graph)
+    kept = [tensor for tensor in graph.initializer if tensor.name in read]
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+    del graph.value_info[:]
+    for node in graph.node:
+      for subgraph in _subgraphs(node):
+        prune(subgraph)
+
+  prune(model.graph)
+  return model
 
 
 def save(model, path):

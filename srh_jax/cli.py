@@ -120,6 +120,13 @@ def _parse_args(argv):
                       "percentile horizontal offset x 1.25 + 8 px, rounded up to a multiple of "
                       "4, at least the checkpoint's training value), printed; a pair with too "
                       "few matches is an error")
+  parser.add_argument("--rectify", action="store_true",
+                      help="for uncalibrated pairs (two handheld shots): rectify each pair from "
+                      "its feature matches (geometry.rectify), predict on the rectified pair and "
+                      "write NAME_rectified_left.png, NAME_rectified_right.png and "
+                      "NAME_homographies.txt (the left then the right 3x3 homography, input "
+                      "pixel -> rectified pixel); every disparity output is in the rectified "
+                      "frame. A pair with too few matches is an error")
   parser.add_argument("--out", default=".", help="output folder (default: the current one)")
   parser.add_argument("--pfm", action="store_true", help="write NAME.pfm (disparity)")
   parser.add_argument("--png", action="store_true",
@@ -177,8 +184,11 @@ def _parse_args(argv):
     parser.error("give --calib or --focal/--baseline, not both")
   if (args.depth or args.ply) and not (args.calib or args.focal is not None):
     parser.error("--depth and --ply need the calibration: --calib, or --focal and --baseline")
+  if args.rectify and (args.depth or args.ply or args.calib or args.focal is not None):
+    parser.error("--rectify's frame has no calibration, so --depth, --ply, --calib and "
+                 "--focal/--baseline do not apply; rectify with the calibration instead")
   if not (args.pfm or args.png or args.npy or args.color or args.depth or args.ply or
-          args.confidence or args.lr_check):
+          args.confidence or args.lr_check or args.rectify):
     parser.error("nothing to write: choose outputs among --pfm --png --npy --color --depth --ply "
                  "--confidence --lr_check")
   if args.min_confidence is not None and not 0 <= args.min_confidence <= 1:
@@ -240,7 +250,9 @@ def _outputs(args, pairs):
   suffixes = [suffix for wanted, suffix in (
       (args.pfm, ".pfm"), (args.png, ".png"), (args.npy, ".npy"), (args.depth, "_depth.pfm"),
       (args.ply, ".ply"), (args.color, "_color.png"), (args.confidence, "_confidence.pfm"),
-      (args.confidence and args.color, "_confidence.png"), (args.lr_check, "_lr.png")) if wanted]
+      (args.confidence and args.color, "_confidence.png"), (args.lr_check, "_lr.png"),
+      (args.rectify, "_rectified_left.png"), (args.rectify, "_rectified_right.png"),
+      (args.rectify, "_homographies.txt")) if wanted]
   inputs = {os.path.abspath(p) for pair in pairs for p in pair[:2]}
   outputs, writers = {}, {}
   for left_path, _, name in pairs:
@@ -265,6 +277,21 @@ def _read_pair(left_path, right_path):
   if left.shape != right.shape:
     raise ValueError(f"{left_path} is {left.shape[1]}x{left.shape[0]} but {right_path} is "
                      f"{right.shape[1]}x{right.shape[0]}: a rectified pair has one size")
+  return left, right
+
+
+def _write_rectified(name, rectified, output):
+  """Writes `geometry.rectify`'s views and homographies, says so; returns the views."""
+  left, right = rectified["left"], rectified["right"]
+  visualize.write_png(output["_rectified_left.png"], left)
+  visualize.write_png(output["_rectified_right.png"], right)
+  np.savetxt(output["_homographies.txt"],
+             np.concatenate([rectified["h_left"], rectified["h_right"]]),
+             header="rows 1-3: the left view's homography, rows 4-6: the right view's; each "
+             "maps an input pixel (x, y, 1) to the rectified frame, where the left pixel (x, y) "
+             "matches the right pixel (x - d, y)")
+  print(f"{name}: rectified from {rectified['matches']} feature matches (their median vertical "
+        f"offset now {rectified['residual']:.2f} px)", flush=True)
   return left, right
 
 
@@ -302,10 +329,13 @@ def main(argv=None):
   max_disp_arg = args.max_disp or trained_max_disp
   _check_png(args, max_disp_arg)
   # Every input checked, and every "auto" range found, before the model runs.
-  ranges = {}
+  ranges, rectified = {}, {}
   for left_path, right_path, name in pairs:
     left, right = _read_pair(left_path, right_path)
     try:
+      if args.rectify:
+        rectified[left_path] = geometry.rectify(left, right)
+        left, right = rectified[left_path]["left"], rectified[left_path]["right"]
       ranges[left_path] = inference.choose_range(left[None], right[None], max_disp_arg,
                                                  args.scale, trained_max_disp)
     except ValueError as e:
@@ -316,6 +346,8 @@ def main(argv=None):
   seen_sizes = set()
   for left_path, right_path, name in pairs:
     left, right = _read_pair(left_path, right_path)
+    if args.rectify:
+      left, right = _write_rectified(name, rectified.pop(left_path), outputs[left_path])
     geometry.warn_if_unrectified(left, right, name)
     h, w, _ = left.shape
     start = time.perf_counter()

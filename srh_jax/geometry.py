@@ -1,5 +1,6 @@
-"""Geometry of a rectified pair: depth from disparity, coloured point clouds, PLY files, the
-left-right consistency of two views' disparities, and a check that a pair is rectified.
+"""Geometry of a stereo pair: depth from disparity, coloured point clouds, PLY files, the
+left-right consistency of two views' disparities, a check that a pair is rectified, its
+disparity range from feature matches, and the rectification of an uncalibrated pair.
 
   depth = geometry.depth_from_disparity(disparity, focal, baseline, doffs)
   points, colours = geometry.point_cloud(depth, left_rgb, focal, cx, cy)
@@ -8,9 +9,10 @@ left-right consistency of two views' disparities, and a check that a pair is rec
   geometry.warn_if_unrectified(left_rgb, right_rgb, name)
   max_disp = geometry.estimate_max_disp(left_rgb, right_rgb)       # the pair's own range
   geometry.warn_if_saturated(disparity, max_disp, name)
+  rectified = geometry.rectify(left_rgb, right_rgb)    # an uncalibrated pair: views, homographies
 
-The range and the rectification check both start from the same sparse
-`matches` (ORB, Lowe's ratio test, one RANSAC fundamental matrix).
+The range and the rectification check start from the same sparse `matches` (ORB, Lowe's ratio
+test, one RANSAC fundamental matrix); `rectify` from the same ORB matches, with its own fit.
 """
 
 import math
@@ -30,6 +32,11 @@ RANGE_MARGIN = 8
 # soft-argmin of a pixel whose disparity lies beyond the range lands just below max_disp.
 SATURATION_PX = 4
 SATURATION_SHARE = 0.02
+# `rectify`: the matches it needs, and the pull of its camera model towards no rotation (px
+# of Sampson distance per radian; the focal length's log_3 pulled RECTIFY_FOCAL_PRIOR as hard).
+RECTIFY_MIN_MATCHES = 50
+RECTIFY_PRIOR = 20.0
+RECTIFY_FOCAL_PRIOR = 0.02
 
 
 def depth_from_disparity(disparity, focal, baseline, doffs=0.0):
@@ -125,6 +132,27 @@ def lr_consistency(d_left, d_right, threshold=1.0):
     return inside & (np.abs(d_left - matched) <= threshold)
 
 
+def _ratio_matches(left, right):
+  """ORB matches of two uint8 RGB views that pass Lowe's ratio test: (points_left,
+  points_right), float32 (N, 2) (x, y), or None where either view has no features."""
+  # ORB finds no keypoint within its 31 px edge threshold, so a side under 63 px has none, and
+  # below a few pixels its 8-level pyramid fails outright (cv2.error in resize).
+  if min(left.shape[:2] + right.shape[:2]) < 63:
+    return None
+  orb = cv2.ORB_create(nfeatures=2000)
+  found = [orb.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY),
+                                None) for image in (left, right)]
+  (keys_l, desc_l), (keys_r, desc_r) = found
+  if desc_l is None or desc_r is None:
+    return None
+  # Repetitive and noise textures match wrongly: Lowe's ratio test keeps the matches whose
+  # nearest descriptor is clearly nearer than the second.
+  pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_l, desc_r, k=2)
+  good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.75 * p[1].distance]
+  return (np.float32([keys_l[m.queryIdx].pt for m in good]).reshape(-1, 2),
+          np.float32([keys_r[m.trainIdx].pt for m in good]).reshape(-1, 2))
+
+
 def matches(left, right, min_matches=20):
   """ORB feature matches of two views that agree on one two-view geometry.
 
@@ -138,26 +166,13 @@ def matches(left, right, min_matches=20):
     matches that pass Lowe's ratio test and agree, within 1 px, on one fundamental matrix
     (float64 (3, 3), x_right^T F x_left = 0), or None when fewer than min_matches do.
   """
-  # ORB finds no keypoint within its 31 px edge threshold, so a side under 63 px has none, and
-  # below a few pixels its 8-level pyramid fails outright (cv2.error in resize).
-  if min(left.shape[:2] + right.shape[:2]) < 63:
+  # Wrong matches that pass the ratio test lift the median above a pixel on rectified
+  # pairs, so only the matches consistent with one two-view geometry (a fundamental matrix,
+  # by RANSAC within 1 px) count: wrong matches rarely agree on one.
+  found = _ratio_matches(left, right)
+  if found is None or len(found[0]) < max(min_matches, 8):
     return None
-  orb = cv2.ORB_create(nfeatures=2000)
-  found = [orb.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY),
-                                None) for image in (left, right)]
-  (keys_l, desc_l), (keys_r, desc_r) = found
-  if desc_l is None or desc_r is None:
-    return None
-  # Repetitive and noise textures match wrongly, and their offsets lift the median above a
-  # pixel on rectified pairs. So: Lowe's ratio test (the nearest descriptor clearly nearer than
-  # the second), then only the matches consistent with one two-view geometry (a fundamental
-  # matrix, by RANSAC within 1 px): wrong matches rarely agree on one.
-  pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_l, desc_r, k=2)
-  good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.75 * p[1].distance]
-  if len(good) < max(min_matches, 8):
-    return None
-  points_l = np.float32([keys_l[m.queryIdx].pt for m in good])
-  points_r = np.float32([keys_r[m.trainIdx].pt for m in good])
+  points_l, points_r = found
   fundamental, inliers = cv2.findFundamentalMat(points_l, points_r, cv2.FM_RANSAC, 1.0, 0.999)
   if inliers is None or fundamental is None or inliers.sum() < min_matches:
     return None
@@ -242,3 +257,116 @@ def warn_if_saturated(disparity, max_disp, name, share=SATURATION_SHARE):
         f"{max_disp}: the scene's disparities likely exceed the range and are clipped; raise "
         "--max_disp (or --max_disp auto), or add --scale auto to downscale the pair",
         stacklevel=2)
+
+
+def _rotation(x, y, z):
+  """Rz @ Ry @ Rx, angles in radians."""
+  cx, sx, cy, sy, cz, sz = np.cos(x), np.sin(x), np.cos(y), np.sin(y), np.cos(z), np.sin(z)
+  rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+  ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+  rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+  return rz @ ry @ rx
+
+
+def _rectifying_homographies(params, width, height):
+  """The camera model's (H_left, H_right) = (K R_left K^-1, K R_right K^-1), K's focal
+  length 3^params[5] (width + height) and principal point the image centre."""
+  y_l, z_l, x_r, y_r, z_r, log_focal = params
+  focal = 3.0 ** log_focal * (width + height)
+  k = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+  k_inv = np.linalg.inv(k)
+  return k @ _rotation(0.0, y_l, z_l) @ k_inv, k @ _rotation(x_r, y_r, z_r) @ k_inv
+
+
+def _sampson(fundamental, points_l, points_r):
+  """Sampson distances (px) of matches to x_r^T F x_l = 0."""
+  a = np.concatenate([points_l, np.ones((len(points_l), 1))], 1)
+  b = np.concatenate([points_r, np.ones((len(points_r), 1))], 1)
+  fa, fb = a @ fundamental.T, b @ fundamental
+  return np.sum(b * fa, 1) / np.sqrt(fa[:, 0] ** 2 + fa[:, 1] ** 2 + fb[:, 0] ** 2 +
+                                     fb[:, 1] ** 2)
+
+
+def apply_homography(homography, points):
+  """(N, 2) points (x, y) mapped by a (3, 3) homography."""
+  points = np.asarray(points, np.float64)
+  mapped = np.concatenate([points, np.ones((len(points), 1))], 1) @ np.asarray(homography).T
+  return mapped[:, :2] / mapped[:, 2:]
+
+
+def rectify(left, right, *, min_matches=RECTIFY_MIN_MATCHES):
+  """Rectifies an uncalibrated pair from its ORB matches (those that pass the ratio test).
+
+  Quasi-Euclidean rectification (Fusiello and Irsara, 2008): each view turns about its camera
+  centre, H = K R K^-1, K with the principal point at the image centre and one unknown focal
+  length; the six unknowns (the left view's rotations about y and z, the right view's about x,
+  y and z, the focal length) minimise the matches' Sampson distances to the rectified
+  geometry x_r^T H_r^T [e_x]_x H_l x_l = 0, robustly (soft L1 at 4, then 1, then 0.5 px, each
+  pass on the matches within 3 times that), from no rotation, with a weak pull towards it
+  (RECTIFY_PRIOR px per radian). The pull decides what the matches leave open: features near a
+  few planes fit a whole family of epipolar geometries. (A free fundamental matrix by RANSAC,
+  and OpenCV's `stereoRectifyUncalibrated` from it, fit such matches as well with far wrong
+  geometries, whose homographies fold the images.)
+
+  Then one similarity common to both views (rows stay aligned) fits the left view's warped
+  image into the frame, and a horizontal shift of the right view only brings the matches'
+  lowest disparities (their 1st percentile) to RANGE_MARGIN px: the network's range starts at
+  0, and sparse features miss parts of the farthest surfaces as they do of the nearest.
+
+  Args:
+    left, right: uint8 (H, W, 3) RGB images of one size, the right camera displaced to the
+      right of the left one (mostly sideways, a little turned: a handheld pair).
+    min_matches: fewer matches than this within 1.5 px of the fitted geometry raise.
+
+  Returns:
+    dict with "left", "right": uint8 (H, W, 3), the rectified views; "h_left", "h_right":
+    float64 (3, 3) homographies from each input view's pixels (x, y, 1) to the rectified
+    frame's, so that the rectified left pixel (x, y) matches the rectified right pixel
+    (x - d, y), d the disparity in the rectified frame; "matches": how many matches the
+    geometry fits; "residual": their median vertical offset after rectification, px.
+
+  Raises:
+    ValueError: too few matches fit one geometry.
+  """
+  import scipy.optimize  # pylint: disable=import-outside-toplevel
+  height, width = left.shape[:2]
+  found = _ratio_matches(left, right)
+  too_few = (f"--rectify: fewer than {min_matches} feature matches between the views agree on "
+             "one two-view geometry; the pair cannot be rectified from its images (too little "
+             "shared texture, or not two views of one scene)")
+  if found is None or len(found[0]) < min_matches:
+    raise ValueError(too_few)
+  points_l, points_r = (np.asarray(p, np.float64) for p in found)
+  e_x = np.array([[0, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64)
+  pull = RECTIFY_PRIOR * np.array([1, 1, 1, 1, 1, RECTIFY_FOCAL_PRIOR])
+
+  def distances(params, keep=slice(None)):
+    h_left, h_right = _rectifying_homographies(params, width, height)
+    return _sampson(h_right.T @ e_x @ h_left, points_l[keep], points_r[keep])
+
+  params, keep = np.zeros(6), np.ones(len(points_l), bool)
+  for scale in (4.0, 1.0, 0.5):
+    params = scipy.optimize.least_squares(
+        lambda p: np.concatenate([distances(p, keep), pull * p]), params, loss="soft_l1",
+        f_scale=scale).x
+    keep = np.abs(distances(params)) < 3 * scale
+  fitted = np.abs(distances(params)) < 1.5
+  if fitted.sum() < min_matches:
+    raise ValueError(too_few)
+  h_left, h_right = _rectifying_homographies(params, width, height)
+  corners = apply_homography(h_left, np.float64([[0, 0], [width - 1, 0], [width - 1, height - 1],
+                                                 [0, height - 1]]))
+  low, high = corners.min(0), corners.max(0)
+  fit = min((width - 1) / (high[0] - low[0]), (height - 1) / (high[1] - low[1]))
+  similarity = np.float64([[fit, 0, -fit * low[0]], [0, fit, -fit * low[1]], [0, 0, 1]])
+  h_left, h_right = similarity @ h_left, similarity @ h_right
+  rect_l = apply_homography(h_left, points_l[fitted])
+  rect_r = apply_homography(h_right, points_r[fitted])
+  shift = float(np.percentile(rect_l[:, 0] - rect_r[:, 0], 1)) - RANGE_MARGIN
+  h_right = np.float64([[1, 0, shift], [0, 1, 0], [0, 0, 1]]) @ h_right
+  warp = lambda image, homography: cv2.warpPerspective(
+      np.ascontiguousarray(image), homography, (width, height), flags=cv2.INTER_LINEAR,
+      borderMode=cv2.BORDER_CONSTANT)
+  return {"left": warp(left, h_left), "right": warp(right, h_right), "h_left": h_left,
+          "h_right": h_right, "matches": int(fitted.sum()),
+          "residual": float(np.median(np.abs(rect_l[:, 1] - rect_r[:, 1])))}

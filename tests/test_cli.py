@@ -16,6 +16,7 @@ import pytest
 
 from srh_jax.checkpoints import formats
 from srh_jax import cli
+from srh_jax import geometry
 from srh_jax.data import readers
 from srh_jax import visualize
 import test_geometry
@@ -232,3 +233,35 @@ def test_max_disp_auto(tmp_path, capsys):
   with pytest.raises(SystemExit):
     _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--scale", "big", "--npy"])
   assert "expected comma-separated numbers or 'auto'" in capsys.readouterr().err
+
+
+def test_rectify(tmp_path, capsys):
+  # A texture 3 px apart, both views turned by known rotations about the camera centre.
+  left, right = _pair(5)
+  turn_l = test_geometry._turned(H, W, 0.4, 0.6, 0.5)
+  turn_r = test_geometry._turned(H, W, -0.5, -0.5, -0.6)
+  _write_rgb(tmp_path / "in/left.png", cv2.warpPerspective(left, turn_l, (W, H)))
+  _write_rgb(tmp_path / "in/right.png", cv2.warpPerspective(right, turn_r, (W, H)))
+  out = tmp_path / "out"
+  _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--rectify", "--npy", "--out", out])
+  assert "left: rectified from " in capsys.readouterr().out
+  rect_l, rect_r = (cv2.cvtColor(cv2.imread(str(out / f"left_rectified_{s}.png")),
+                                 cv2.COLOR_BGR2RGB) for s in ("left", "right"))
+  assert geometry.vertical_misalignment(rect_l, rect_r) < 0.5
+  homographies = np.loadtxt(out / "left_homographies.txt")
+  assert homographies.shape == (6, 3)
+  # The known correspondences (x, y) <-> (x - 3, y), through the known turns and the written
+  # homographies, land on one row.
+  y, x = np.mgrid[40:H - 40, 40:W - 40].reshape(2, -1).astype(np.float64)
+  _, yl = test_geometry._project(homographies[:3] @ turn_l, x, y)
+  _, yr = test_geometry._project(homographies[3:] @ turn_r, x - 3, y)
+  assert np.percentile(np.abs(yl - yr), 95) < 1.0
+  assert np.load(out / "left.npy").shape == (H, W)
+  flat = np.full((H, W, 3), 128, np.uint8)
+  _write_rgb(tmp_path / "in/flat.png", flat)
+  with pytest.raises(ValueError, match=r"^flat: --rectify: fewer than 50 feature matches"):
+    _run([tmp_path / "in/flat.png", tmp_path / "in/flat.png", "--rectify", "--out", out])
+  with pytest.raises(SystemExit):
+    _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--rectify", "--depth",
+          "--focal", 1, "--baseline", 1])
+  assert "--rectify's frame has no calibration" in capsys.readouterr().err

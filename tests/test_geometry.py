@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from srh_jax.data import synthetic
+from srh_jax.evaluation import baselines
 from srh_jax import geometry
 
 H, W = 200, 250
@@ -144,3 +145,70 @@ def test_warn_if_saturated():
     geometry.warn_if_saturated(disparity, 53.5, "p1")  # the ramp's top 0.5 px: 1 %
   with pytest.warns(UserWarning, match=r"4\.0 %"):
     geometry.warn_if_saturated(disparity, 52, "p1")  # the ramp's top 2 px of 50: 4 %
+
+
+def _turned(pair_h, pair_w, x, y, z, focal=400.0):
+  """The homography K R K^-1 of a camera turned by (x, y, z) degrees about its centre."""
+  k = np.array([[focal, 0, pair_w / 2], [0, focal, pair_h / 2], [0, 0, 1]])
+  a, b, c = np.deg2rad([x, y, z])
+  rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+  ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+  rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+  return k @ rz @ ry @ rx @ np.linalg.inv(k)
+
+
+def _project(homography, x, y):
+  p = homography @ np.stack([x, y, np.ones_like(x)])
+  return p[0] / p[2], p[1] / p[2]
+
+
+@pytest.mark.parametrize("style, seed, index", [("out_of_style", 3, 1), ("train", 1, 3)])
+def test_rectify_undoes_known_rotations(style, seed, index):
+  """A procedural pair (rectified by construction, known disparities) whose two views are
+  turned by known rotations (a handheld pair: 7-9 px vertical offsets). Rectified, its matches
+  are on one row (the check's median under 0.5 px); every non-occluded pixel with its true
+  match, carried through the known warps and the found rectification, lands on one row
+  (95 % within 1 px); and a stand-in matcher (StereoSGBM) finds the rectified frame's true
+  disparities nearly as well as the unwarped pair's."""
+  h, w = 256, 320
+  pair = synthetic.generate(seed, index, h, w, 48, style=style)
+  turn_l, turn_r = _turned(h, w, 0.5, 0.8, 0.7), _turned(h, w, -0.6, -0.7, -0.8)
+  left = cv2.warpPerspective(pair["left"], turn_l, (w, h))
+  right = cv2.warpPerspective(pair["right"], turn_r, (w, h))
+  assert geometry.vertical_misalignment(left, right) > 5
+  out = geometry.rectify(left, right)
+  assert out["left"].shape == out["right"].shape == (h, w, 3)
+  assert geometry.vertical_misalignment(out["left"], out["right"]) < 0.5
+
+  y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+  keep = pair["nocc"]
+  d = pair["disparity"][keep].astype(np.float64)
+  xl, yl = _project(out["h_left"] @ turn_l, x[keep], y[keep])
+  xr, yr = _project(out["h_right"] @ turn_r, x[keep] - d, y[keep])
+  assert np.percentile(np.abs(yl - yr), 95) < 1.0
+  # The true disparity of the rectified frame, at the rectified left pixels that come from a
+  # non-occluded pixel inside the unwarped view: rectified x_left - x_right of its match.
+  back = np.linalg.inv(out["h_left"] @ turn_l)
+  ox, oy = _project(back, x.ravel(), y.ravel())
+  oi, oj = np.rint(oy).astype(int), np.rint(ox).astype(int)
+  inside = (oi >= 0) & (oi < h) & (oj >= 0) & (oj < w)
+  oi, oj = np.clip(oi, 0, h - 1), np.clip(oj, 0, w - 1)
+  valid = (inside & pair["nocc"][oi, oj]).reshape(h, w)
+  od = pair["disparity"][oi, oj]
+  mx, _ = _project(out["h_right"] @ turn_r, ox - od, oy)
+  truth = (x.ravel() - mx).reshape(h, w)
+  assert valid.mean() > 0.5 and truth[valid].min() > -2
+  top = int(16 * np.ceil((truth[valid].max() + 4) / 16))
+  epe_rectified = np.abs(baselines.sgbm(out["left"], out["right"], max_disp=top) - truth)[valid]
+  epe_unwarped = np.abs(baselines.sgbm(pair["left"], pair["right"], max_disp=64) -
+                        pair["disparity"])[pair["nocc"]]
+  assert epe_rectified.mean() < 1.5 * epe_unwarped.mean() + 0.5
+
+
+def test_rectify_refuses_a_pair_without_matches():
+  flat = np.full((H, W, 3), 128, np.uint8)
+  with pytest.raises(ValueError, match="--rectify: fewer than 50 feature matches"):
+    geometry.rectify(flat, flat)
+  # Two different textures share no geometry.
+  with pytest.raises(ValueError, match="--rectify: fewer than 50"):
+    geometry.rectify(texture_pair(0, H, W)[0], texture_pair(1, H, W)[0])

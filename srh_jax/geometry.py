@@ -24,7 +24,7 @@ import numpy as np
 # `estimate_max_disp`: the upper percentile of the matches' horizontal offsets, and the
 # gain and margin on it. Sparse features miss parts of the nearest surfaces (weakly textured or
 # repetitive, or within ORB's 31 px of the border), so the margin is generous:
-# benchmarks/results/max_disp_auto.md measures how often the range still falls short.
+# benchmarks/results/range_auto.md measures how often the range still falls short.
 RANGE_PERCENTILE = 99.5
 RANGE_GAIN = 1.25
 RANGE_MARGIN = 8

@@ -50,7 +50,7 @@ def _jitted_apply(confidence=False, **model_options):
 
 
 # scale="auto" downscales a pair only where its range is over AUTO_SCALE_SLACK times the
-# weights' training range (benchmarks/results/scale_auto.md measures what it costs and gains).
+# weights' training range (benchmarks/results/range_auto.md measures what it costs and gains).
 AUTO_SCALE_SLACK = 1.5
 
 

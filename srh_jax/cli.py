@@ -5,11 +5,14 @@ clouds for rectified stereo pairs.
   srh-predict 'MiddEval3/trainingQ/*/im0.png' 'MiddEval3/trainingQ/*/im1.png' \
       --checkpoint converted/sceneflow --max_disp 256 --calib auto --depth --ply --out out/
   srh-predict left.png right.png --confidence --lr_check --min_confidence 0.2 --ply --calib c.txt
+  srh-predict left.png right.png --max_disp auto --scale auto --pfm    # range from the pair
+  srh-predict handheld_a.jpg handheld_b.jpg --rectify --max_disp auto --color   # uncalibrated
 
 It writes disparity (PFM, KITTI PNG, .npy, colour PNG), depth (PFM), coloured point clouds
 (PLY), a per-pixel confidence and a left-right check (which can filter depth and points) for
-one pair, two folders or two glob patterns of pairs. This module owns the journey of the
-user's data: arguments -> pairs -> calibrations -> output paths (all checked
+one pair, two folders or two glob patterns of pairs, and can rectify uncalibrated pairs and
+find each pair's disparity range first. This module owns the journey of the user's data:
+arguments -> pairs -> calibrations -> output paths -> rectifications and ranges (all checked
 before the model runs) -> weights (any format of `srh_jax.checkpoints.load_variables`) ->
 `srh_jax.predict` per pair -> files.
 """
@@ -190,7 +193,7 @@ def _parse_args(argv):
   if not (args.pfm or args.png or args.npy or args.color or args.depth or args.ply or
           args.confidence or args.lr_check or args.rectify):
     parser.error("nothing to write: choose outputs among --pfm --png --npy --color --depth --ply "
-                 "--confidence --lr_check")
+                 "--confidence --lr_check --rectify")
   if args.min_confidence is not None and not 0 <= args.min_confidence <= 1:
     parser.error(f"--min_confidence must be in [0, 1], got {args.min_confidence}")
   if args.min_confidence is not None and not (args.depth or args.ply):

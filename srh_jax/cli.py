@@ -5,11 +5,14 @@ clouds for rectified stereo pairs.
   srh-predict 'MiddEval3/trainingQ/*/im0.png' 'MiddEval3/trainingQ/*/im1.png' \
       --checkpoint converted/sceneflow --max_disp 256 --calib auto --depth --ply --out out/
   srh-predict left.png right.png --confidence --lr_check --min_confidence 0.2 --ply --calib c.txt
+  srh-predict left.png right.png --max_disp auto --scale auto --pfm    # range from the pair
+  srh-predict handheld_a.jpg handheld_b.jpg --rectify --max_disp auto --color   # uncalibrated
 
 It writes disparity (PFM, KITTI PNG, .npy, colour PNG), depth (PFM), coloured point clouds
 (PLY), a per-pixel confidence and a left-right check (which can filter depth and points) for
-one pair, two folders or two glob patterns of pairs. This module owns the journey of the
-user's data: arguments -> pairs -> calibrations -> output paths (all checked
+one pair, two folders or two glob patterns of pairs, and can rectify uncalibrated pairs and
+find each pair's disparity range first. This module owns the journey of the user's data:
+arguments -> pairs -> calibrations -> output paths -> rectifications and ranges (all checked
 before the model runs) -> weights (any format of `srh_jax.checkpoints.load_variables`) ->
 `srh_jax.predict` per pair -> files.
 """
@@ -36,11 +39,24 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
 
 def _scales(text):
-  """--scale's value: comma-separated factors -> tuple of floats."""
+  """--scale's value: comma-separated factors -> tuple of floats, or "auto"."""
+  if text == "auto":
+    return text
   try:
     return tuple(float(s) for s in text.split(","))
   except ValueError:
-    raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    raise argparse.ArgumentTypeError(f"expected comma-separated numbers or 'auto', got "
+                                     f"{text!r}") from None
+
+
+def _max_disp(text):
+  """--max_disp's value: an int, or "auto"."""
+  if text == "auto":
+    return text
+  try:
+    return int(text)
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected a multiple of 4 or 'auto', got {text!r}") from None
 
 
 def find_pairs(left, right):
@@ -87,7 +103,10 @@ def _parse_args(argv):
       epilog="Outputs go to OUT/NAME*, NAME the left image's path relative to the common folder "
       "of the left images, without extension. Depth and points are in the baseline's unit "
       "(millimetres for calib.txt). Pairs whose features are vertically offset by more than "
-      "1 px get a warning. The first pair of each size includes compilation time.")
+      "1 px get a warning, and so do disparity maps of which over "
+      f"{100 * geometry.SATURATION_SHARE:g} %% lies within {geometry.SATURATION_PX} px of "
+      "max_disp (clipped: raise --max_disp or add --scale auto). The first pair of each size "
+      "includes compilation time.")
   parser.add_argument("left", help="left image, folder of left images, or glob pattern")
   parser.add_argument("right", help="right image, folder of right images, or glob pattern")
   weights = parser.add_mutually_exclusive_group()
@@ -97,9 +116,20 @@ def _parse_args(argv):
                        "the weights shipped with the package (srh_jax.checkpoints.pretrained)")
   weights.add_argument("--random_init", type=int, metavar="SEED",
                        help="random weights: for timing and memory checks only")
-  parser.add_argument("--max_disp", type=int,
+  parser.add_argument("--max_disp", type=_max_disp,
                       help="disparity range at test time, a multiple of 4 (default: the "
-                      "checkpoint's training value, else 192); memory does not grow with it")
+                      "checkpoint's training value, else 192); memory does not grow with it. "
+                      "'auto': each pair's own range from its feature matches (their 99.5th "
+                      "percentile horizontal offset x 1.25 + 8 px, rounded up to a multiple of "
+                      "4, at least the checkpoint's training value), printed; a pair with too "
+                      "few matches is an error")
+  parser.add_argument("--rectify", action="store_true",
+                      help="for uncalibrated pairs (two handheld shots): rectify each pair from "
+                      "its feature matches (geometry.rectify), predict on the rectified pair and "
+                      "write NAME_rectified_left.png, NAME_rectified_right.png and "
+                      "NAME_homographies.txt (the left then the right 3x3 homography, input "
+                      "pixel -> rectified pixel); every disparity output is in the rectified "
+                      "frame. A pair with too few matches is an error")
   parser.add_argument("--out", default=".", help="output folder (default: the current one)")
   parser.add_argument("--pfm", action="store_true", help="write NAME.pfm (disparity)")
   parser.add_argument("--png", action="store_true",
@@ -137,7 +167,9 @@ def _parse_args(argv):
                       help="resize the pair by this factor before the network and the disparity "
                       "back (default 1: the release's protocol; 1.5: finer matching at 2.25x the "
                       "time); several, comma-separated (e.g. 1,2): each pixel from the factor "
-                      "whose disparity distribution is narrowest")
+                      "whose disparity distribution is narrowest); 'auto': where max_disp is "
+                      f"over {inference.AUTO_SCALE_SLACK:g}x the checkpoint's training range, "
+                      "downscale the pair so that it fits that range (printed), else 1")
   args = parser.parse_args(argv)
   if args.color_scale not in ("pair", "folder"):
     try:
@@ -155,10 +187,13 @@ def _parse_args(argv):
     parser.error("give --calib or --focal/--baseline, not both")
   if (args.depth or args.ply) and not (args.calib or args.focal is not None):
     parser.error("--depth and --ply need the calibration: --calib, or --focal and --baseline")
+  if args.rectify and (args.depth or args.ply or args.calib or args.focal is not None):
+    parser.error("--rectify's frame has no calibration, so --depth, --ply, --calib and "
+                 "--focal/--baseline do not apply; rectify with the calibration instead")
   if not (args.pfm or args.png or args.npy or args.color or args.depth or args.ply or
-          args.confidence or args.lr_check):
+          args.confidence or args.lr_check or args.rectify):
     parser.error("nothing to write: choose outputs among --pfm --png --npy --color --depth --ply "
-                 "--confidence --lr_check")
+                 "--confidence --lr_check --rectify")
   if args.min_confidence is not None and not 0 <= args.min_confidence <= 1:
     parser.error(f"--min_confidence must be in [0, 1], got {args.min_confidence}")
   if args.min_confidence is not None and not (args.depth or args.ply):
@@ -166,8 +201,8 @@ def _parse_args(argv):
   if not (math.isfinite(args.lr_threshold) and args.lr_threshold >= 0):
     parser.error(f"--lr_threshold must be a finite number >= 0, got {args.lr_threshold}")
   try:
-    inference.check_scale(args.scale, "--scale")
-    if args.max_disp is not None:
+    inference.check_scale(args.scale, "--scale", allow_auto=True)
+    if args.max_disp not in (None, "auto"):
       srhnet.check_max_disp(args.max_disp, "--max_disp")
   except ValueError as e:
     parser.error(str(e))
@@ -218,7 +253,9 @@ def _outputs(args, pairs):
   suffixes = [suffix for wanted, suffix in (
       (args.pfm, ".pfm"), (args.png, ".png"), (args.npy, ".npy"), (args.depth, "_depth.pfm"),
       (args.ply, ".ply"), (args.color, "_color.png"), (args.confidence, "_confidence.pfm"),
-      (args.confidence and args.color, "_confidence.png"), (args.lr_check, "_lr.png")) if wanted]
+      (args.confidence and args.color, "_confidence.png"), (args.lr_check, "_lr.png"),
+      (args.rectify, "_rectified_left.png"), (args.rectify, "_rectified_right.png"),
+      (args.rectify, "_homographies.txt")) if wanted]
   inputs = {os.path.abspath(p) for pair in pairs for p in pair[:2]}
   outputs, writers = {}, {}
   for left_path, _, name in pairs:
@@ -246,6 +283,44 @@ def _read_pair(left_path, right_path):
   return left, right
 
 
+def _write_rectified(name, rectified, output):
+  """Writes `geometry.rectify`'s views and homographies, says so; returns the views."""
+  left, right = rectified["left"], rectified["right"]
+  visualize.write_png(output["_rectified_left.png"], left)
+  visualize.write_png(output["_rectified_right.png"], right)
+  np.savetxt(output["_homographies.txt"],
+             np.concatenate([rectified["h_left"], rectified["h_right"]]),
+             header="rows 1-3: the left view's homography, rows 4-6: the right view's; each "
+             "maps an input pixel (x, y, 1) to the rectified frame, where the left pixel (x, y) "
+             "matches the right pixel (x - d, y)")
+  print(f"{name}: rectified from {rectified['matches']} feature matches (their median vertical "
+        f"offset now {rectified['residual']:.2f} px)", flush=True)
+  return left, right
+
+
+def _check_png(args, max_disp):
+  """--png holds disparities below 256 px: ValueError for a larger integer max_disp."""
+  if args.png and max_disp != "auto" and max_disp >= 256:
+    raise ValueError(f"--png (KITTI 16-bit, d * 256) holds disparities below 256 px but max_disp "
+                     f"is {max_disp}; use --pfm or --npy")
+
+
+def _print_range(name, args, max_disp, scale, trained_max_disp):
+  """Says what --max_disp auto and --scale auto chose for the pair."""
+  found = []
+  if args.max_disp == "auto":
+    found.append(f"--max_disp auto: {max_disp} px from the pair's feature matches")
+  if args.scale == "auto":
+    factor = scale[0]
+    found.append(f"--scale auto: {factor:.3g}" + (
+        f" (the network runs the pair at {factor:.3g}x with max_disp "
+        f"{4 * math.ceil(max_disp * factor / 4)}, the weights' range {trained_max_disp})"
+        if factor != 1 else f" (max_disp {max_disp} within {inference.AUTO_SCALE_SLACK:g}x the "
+        f"weights' range {trained_max_disp})"))
+  if found:
+    print(f"{name}: " + "; ".join(found), flush=True)
+
+
 def main(argv=None):
   """Runs the command line (`srh-predict --help`); argv defaults to sys.argv[1:]."""
   args = _parse_args(argv)
@@ -253,21 +328,35 @@ def main(argv=None):
   calibrations = _calibrations(args, pairs)
   outputs = _outputs(args, pairs)
   variables, model_config = _load_weights(args)
-  max_disp = args.max_disp or model_config.get("max_disp", 192)
-  if args.png and max_disp >= 256:
-    raise ValueError(f"--png (KITTI 16-bit, d * 256) holds disparities below 256 px but max_disp "
-                     f"is {max_disp}; use --pfm or --npy")
-  for left_path, right_path, _ in pairs:  # every input checked before the model runs
-    _read_pair(left_path, right_path)
+  trained_max_disp = model_config.get("max_disp", 192)
+  max_disp_arg = args.max_disp or trained_max_disp
+  _check_png(args, max_disp_arg)
+  # Every input checked, and every "auto" range found, before the model runs.
+  ranges, rectified = {}, {}
+  for left_path, right_path, name in pairs:
+    left, right = _read_pair(left_path, right_path)
+    try:
+      if args.rectify:
+        rectified[left_path] = geometry.rectify(left, right)
+        left, right = rectified[left_path]["left"], rectified[left_path]["right"]
+      ranges[left_path] = inference.choose_range(left[None], right[None], max_disp_arg,
+                                                 args.scale, trained_max_disp)
+    except ValueError as e:
+      raise ValueError(f"{name}: {e}") from e
+    _check_png(args, ranges[left_path][0])
   # With a folder-wide colour scale the colour images wait for the last pair.
   folder_colors = {}
   seen_sizes = set()
   for left_path, right_path, name in pairs:
     left, right = _read_pair(left_path, right_path)
+    if args.rectify:
+      left, right = _write_rectified(name, rectified.pop(left_path), outputs[left_path])
     geometry.warn_if_unrectified(left, right, name)
     h, w, _ = left.shape
     start = time.perf_counter()
-    options = dict(max_disp=max_disp, regression=args.regression, scale=args.scale,
+    max_disp, scale = ranges[left_path]
+    _print_range(name, args, max_disp, scale, trained_max_disp)
+    options = dict(max_disp=max_disp, regression=args.regression, scale=scale,
                    **formats.model_options(model_config))
     if args.confidence or args.min_confidence is not None or args.lr_check:
       checks = inference.predict_with_checks(
@@ -277,6 +366,7 @@ def main(argv=None):
     else:
       checks, disparity = {}, inference.predict(variables, left, right, **options)
     seconds = time.perf_counter() - start
+    geometry.warn_if_saturated(disparity, max_disp, name)
     size = srhnet.padded_size(h, w)
     note = "" if size in seen_sizes else " (first pair of this size: includes compilation)"
     seen_sizes.add(size)

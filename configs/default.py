@@ -51,11 +51,11 @@ def get_config():
   config.data.kitti_val_holdout = True
   # "Q", "H", "F" (MiddEval3) or "full" (the 2014 full-size scenes, perfect calibration).
   config.data.middlebury_resolution = "Q"
-  # Synthetic pairs (srh_jax.data.synthetic.generate): train, val, test and val_ood draw with
-  # seeds synthetic_seed + 0, 1, 2, 3.
+  # Synthetic pairs (srh_jax.data.synthetic.generate): train, val, test, val_ood and val_detail
+  # draw with seeds synthetic_seed + 0, 1, 2, 3, 4.
   config.data.synthetic_seed = 0
   config.data.synthetic_length = 100_000  # pairs of the train split
-  config.data.synthetic_val_length = 200  # pairs of each of the val, test and val_ood splits
+  config.data.synthetic_val_length = 200  # pairs of each of val, test, val_ood and val_detail
   config.data.synthetic_height = 288
   config.data.synthetic_width = 640
   config.data.synthetic_max_disp = 192  # every disparity lies in [0, synthetic_max_disp)
@@ -63,6 +63,17 @@ def get_config():
   # View-dependent camera effects (exposure, gamma, colour, blur, noise, JPEG, highlights).
   config.data.synthetic_photometry = True
   config.data.synthetic_noise_std = 2.0  # sensor noise, in uint8 levels
+  # Scene options of the training style's splits (train, val, test; the held-out val_ood and
+  # val_detail stay fixed); 0 everywhere is the generator's original scenes.
+  # Mean number of extra small and thin objects per scene (radius 1.5-12 px, twigs, short wires).
+  config.data.synthetic_small_objects = 0
+  # Chance that a scene is drawn at a scale in [1/2, 1): smaller objects, thinner parts, finer
+  # textures (disparities unchanged).
+  config.data.synthetic_scale_jitter = 0.0
+  config.data.synthetic_relief = 0.0  # chance per object of fine disparity relief (0.2-1.5 px)
+  # Chance of 1-3 patches covering one view only; the pixels they hide, or hide the match of,
+  # are invalid.
+  config.data.synthetic_occluders = 0.0
   # Training augmentation (srh_jax.data.transforms.augment); all off is the release's recipe
   # (a random crop only).
   config.data.augment = ml_collections.ConfigDict()

@@ -316,6 +316,35 @@ def test_synthetic_out_of_style_split():
     datasets.build(_config("kitti2015", "/nowhere"), "val_ood")
 
 
+def test_synthetic_detail_split_and_generator_options():
+  config = _config("synthetic",
+                   "",
+                   synthetic_length=2,
+                   synthetic_val_length=2,
+                   synthetic_height=32,
+                   synthetic_width=48,
+                   synthetic_max_disp=16)
+  # The real-scene-structure split, in its own style at its own seed (synthetic_seed + 4).
+  expected = synthetic.generate(config.synthetic_seed + 4, 1, 32, 48, 16, style="detail")
+  np.testing.assert_array_equal(datasets.build(config, "val_detail")[1]["left"], expected["left"])
+  assert "val_detail" in datasets.SYNTHETIC_SPLITS
+  with pytest.raises(ValueError, match="split 'val_detail' exists for data.name = 'synthetic'"):
+    datasets.build(_config("kitti2015", "/nowhere"), "val_detail")
+  # The default options are the original scenes.
+  np.testing.assert_array_equal(datasets.build(config, "train")[0]["left"],
+                                synthetic.generate(config.synthetic_seed, 0, 32, 48, 16)["left"])
+  # The options change the training style's splits, not the held-out ones.
+  config.synthetic_small_objects, config.synthetic_occluders = 5, 0.5
+  options = dict(small_objects=5, scale_jitter=0.0, relief=0.0, occluders=0.5)
+  np.testing.assert_array_equal(
+      datasets.build(config, "val")[1]["disparity"],
+      synthetic.generate(config.synthetic_seed + 1, 1, 32, 48, 16, **options)["disparity"])
+  np.testing.assert_array_equal(datasets.build(config, "val_detail")[1]["left"], expected["left"])
+  np.testing.assert_array_equal(
+      datasets.build(config, "val_ood")[0]["left"],
+      synthetic.generate(config.synthetic_seed + 3, 0, 32, 48, 16, style="out_of_style")["left"])
+
+
 def test_synthetic_photometry_switch():
   config = _config("synthetic",
                    "",

@@ -190,20 +190,21 @@ def test_disparity_histogram_covers_the_range():
     assert fractions.max() < 0.6, (style, fractions)
 
 
-def test_out_of_style_never_uses_a_training_texture_source(monkeypatch):
-  train, held_out = textures.STYLES["train"], textures.STYLES["out_of_style"]
+@pytest.mark.parametrize("style", ["out_of_style", "detail"])
+def test_held_out_styles_never_use_a_training_texture_source(monkeypatch, style):
+  train, held_out = textures.STYLES["train"], textures.STYLES[style]
   train_sources = set(train.photos) | {name for name, _ in train.families}
   used = []
   original = textures.random_texture
 
-  def recording(rng, style, height, width):
-    texture, source = original(rng, style, height, width)
+  def recording(rng, style, height, width, scale=1.0):
+    texture, source = original(rng, style, height, width, scale)
     used.append(source)
     return texture, source
 
   monkeypatch.setattr(textures, "random_texture", recording)
   for index in range(6):
-    synthetic.generate(2, index, 48, 64, 32, style="out_of_style")
+    synthetic.generate(2, index, 48, 64, 32, style=style)
   assert used and not set(used) & train_sources
   allowed = set(held_out.photos) | {name for name, _ in held_out.families}
   assert set(used) <= allowed
@@ -277,3 +278,137 @@ def test_bad_arguments():
     synthetic.generate(0, 0, 32, 32, 16, style="night")
   with pytest.raises(ValueError, match="length must be positive"):
     synthetic.SyntheticDataset(0, 0, 32, 32, 16)
+
+
+def _objects_only(**fields):
+  """The training layout with no ground, wall or regular objects, plus the given fields."""
+  return dataclasses.replace(layouts.LAYOUTS["train"], objects=(0, 1), ground_probability=0.0,
+                             wall_probability=0.0, **fields)
+
+
+def test_small_objects_are_small_and_as_many_as_asked():
+  height, width, max_disp, mean = 96, 128, 32, 10
+  layout = _objects_only(small_objects=mean)
+  counts, areas = [], []
+  for index in range(30):
+    layers = layouts.random_layers(np.random.default_rng(index), layout, height, width,
+                                   max_disp, integer=False)
+    objects = layers[1:]  # after the background
+    counts.append(len(objects))
+    areas += [int(layer.mask.sum()) for layer in objects]
+  # Uniform on 0 .. 2 * mean per scene (mean 10), less the few that fall off the canvas.
+  assert 0.7 * mean < np.mean(counts) <= mean + 1.5 and max(counts) <= 2 * mean
+  # Radius at most 8 * 1.5 = 12 px (a disc of at most ~450 px) or a 1-2 px twig of at most
+  # 0.35 * 1.2 * 96 = 40 px; a regular object here is up to 0.3 * sqrt(96 * 128) * 1.5 = 50 px.
+  assert max(areas) < 700 and np.median(areas) < 150
+  # Without the option the same layout has the background only.
+  assert len(layouts.random_layers(np.random.default_rng(0), _objects_only(), height, width,
+                                   max_disp, integer=False)) == 1
+
+
+def test_relief_varies_disparity_inside_flat_objects_within_the_slope_bound():
+  # Planar fields only: without relief each object's field is its own best plane.
+  height, width, max_disp = 96, 128, 48
+  rough, smooth = [], []
+  for relief, out in ((1.0, rough), (0.0, smooth)):
+    layout = dataclasses.replace(layouts.LAYOUTS["train"], fields=(("plane", 1.0),),
+                                 shapes=(("ellipse", 1.0), ("box", 1.0)), objects=(6, 7),
+                                 ground_probability=0.0, relief=relief)
+    for index in range(6):
+      for layer in layouts.random_layers(np.random.default_rng(index), layout, height, width,
+                                         max_disp, integer=False)[1:]:
+        ys, xs = np.nonzero(layer.mask)
+        if xs.size < 200:
+          continue
+        values = layer.disparity[ys, xs].astype(np.float64)
+        design = np.stack([xs, ys, np.ones_like(xs)], 1).astype(np.float64)
+        residual = values - design @ np.linalg.lstsq(design, values, rcond=None)[0]
+        out.append(residual.std())
+        assert np.abs(np.diff(layer.disparity, axis=1)).max() <= layouts.MAX_DX + 1e-5
+  assert np.median(smooth) < 0.01  # planes (a few clipped at the range's ends)
+  # Bumps 0.2-1.5 px high: well above float rounding, below a pixel-scale step.
+  assert 0.05 < np.median(rough) < 1.5, np.median(rough)
+
+
+def test_relief_and_small_objects_keep_the_two_views_consistent():
+  sample = synthetic.generate(11, 0, 128, 256, 64, photometry_effects=False, small_objects=20,
+                              relief=1.0, scale_jitter=1.0)
+  left = sample["left"].astype(np.float32)
+  inner = cv2.erode(sample["nocc"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+  error = np.abs(_warp_right_to_left(sample["right"], sample["disparity"]) - left)[inner]
+  no_shift = np.abs(
+      _warp_right_to_left(sample["right"], np.zeros_like(sample["disparity"])) - left)[inner]
+  assert inner.mean() > 0.3
+  assert np.median(error) < 2.0
+  assert np.median(error) * 4 < np.median(no_shift)
+
+
+def test_scale_jitter_shrinks_objects():
+  height, width, max_disp = 96, 128, 32
+
+  def median_area(scale_jitter):
+    layout = dataclasses.replace(layouts.LAYOUTS["train"], shapes=(("ellipse", 1.0),),
+                                 objects=(8, 9), ground_probability=0.0,
+                                 scale_jitter=scale_jitter)
+    areas, scales = [], []
+    for index in range(25):
+      layers = layouts.random_layers(np.random.default_rng(index), layout, height, width,
+                                     max_disp, integer=False)
+      scales.append(layers[0].scale)
+      areas += [layer.mask.sum() for layer in layers[1:]]
+    return np.median(areas), scales
+
+  full, scales = median_area(0.0)
+  assert set(scales) == {1.0}
+  half, scales = median_area(1.0)
+  assert 0.5 <= min(scales) and max(scales) < 1.0
+  # Areas scale with the square of a log-uniform factor in [1/2, 1): about 0.5 on the median.
+  assert 0.3 < half / full < 0.75, half / full
+
+
+def test_occluders_hide_one_view_and_mark_what_they_hide_invalid():
+  height, width, max_disp = 64, 96, 32
+  rows = np.arange(height)[:, None]
+  some_hidden = 0
+  for index in range(6):
+    options = dict(integer_disparity=True, photometry_effects=False)
+    clear = synthetic.generate(3, index, height, width, max_disp, **options)
+    covered = synthetic.generate(3, index, height, width, max_disp, occluders=1.0, **options)
+    # The ground truth is the scene's, whatever covers a view.
+    np.testing.assert_array_equal(covered["disparity"], clear["disparity"])
+    assert clear["valid"].all()
+    at = np.clip(np.arange(width)[None, :] - clear["disparity"].astype(int), 0, width - 1)
+    changed_left = np.any(covered["left"] != clear["left"], axis=-1)
+    changed_match = np.any(covered["right"][rows, at] != clear["right"][rows, at], axis=-1)
+    changed_match &= np.arange(width)[None, :] - clear["disparity"] >= 0
+    # Every pixel that a patch changed, in the left view or at its match, is invalid ...
+    assert not covered["valid"][changed_left | changed_match].any()
+    # ... and valid pixels see exactly the clear scene in both views.
+    assert not (covered["nocc"] & ~clear["nocc"]).any()
+    assert not (covered["nocc"] & ~covered["valid"]).any()
+    hidden = ~covered["valid"]
+    some_hidden += hidden.any()
+    assert hidden.mean() < 0.5
+  assert some_hidden >= 5  # 1-3 patches per pair; one may fall outside what is matched
+
+
+def test_options_at_zero_are_the_original_scenes():
+  for style in synthetic.STYLES:
+    plain = synthetic.generate(5, 2, 48, 64, 32, style=style)
+    zero = synthetic.generate(5, 2, 48, 64, 32, style=style, occluders=0.0)
+    for key in ("left", "right", "disparity", "valid", "nocc"):
+      np.testing.assert_array_equal(plain[key], zero[key])
+  train = synthetic.generate(5, 2, 48, 64, 32, small_objects=0, scale_jitter=0.0, relief=0.0)
+  np.testing.assert_array_equal(train["left"], synthetic.generate(5, 2, 48, 64, 32)["left"])
+  with pytest.raises(ValueError, match="occluders is a probability"):
+    synthetic.generate(0, 0, 32, 32, 16, occluders=1.5)
+
+
+def test_detail_style_has_more_small_parts_than_train():
+  def jumps(style):
+    """Mean horizontal disparity jumps > 1 px per row."""
+    return np.mean([(np.abs(np.diff(synthetic.generate(
+        9, i, 96, 128, 32, style=style, photometry_effects=False)["disparity"], axis=1)) > 1).sum(1)
+                    .mean() for i in range(8)])
+
+  assert jumps("detail") > 1.3 * jumps("train")

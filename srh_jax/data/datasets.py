@@ -21,9 +21,12 @@ defaults: configs/default.py). The roots it accepts:
     .png/.jpg, disparities .pfm/.png (KITTI encoding)/.npy with the image's file stem.
 
 Splits:
-  synthetic: train, val and test in the training style; val_ood (synthetic only) in the held-out
-    style of the synthetic generator (photographs, procedural textures and layouts that train never uses),
-    validation that predicts transfer better than val does.
+  synthetic: train, val and test in the training style (with config.data's generator options);
+    val_ood (synthetic only) in the held-out style of the synthetic generator (photographs,
+    procedural textures and layouts that train never uses), validation that predicts transfer
+    better than val does; val_detail (synthetic only) in the held-out "detail" style (held-out
+    photographs on cluttered layouts with many small and thin objects and fine relief, a mostly
+    matched camera pair), on which StereoSGBM scores about as on real pairs.
   sceneflow: train = FlyingThings3D TRAIN + Driving + Monkaa (35,454); val, test = FlyingThings3D
     TEST (see sceneflow_val_size). flyingthings_subset: train = train/, val and test = val/.
   kitti: train, val = the fixed split of `folders.KITTI2015_VAL` / `KITTI2012_VAL`; test = testing/ (no ground truth).
@@ -52,8 +55,12 @@ from srh_jax.data import transforms
 NAMES = ("synthetic", "sceneflow", "flyingthings_subset", "kitti2015", "kitti2012", "middlebury",
          "eth3d", "folder")
 SPLITS = ("train", "val", "test")
-# The synthetic data's extra split: validation in the held-out style (synthetic.STYLES).
-SYNTHETIC_SPLITS = SPLITS + ("val_ood",)
+# The synthetic data's extra splits: validation in the held-out style ("val_ood") and in the
+# held-out real-scene-structure style ("val_detail"); synthetic.STYLES.
+SYNTHETIC_SPLITS = SPLITS + ("val_ood", "val_detail")
+# Style of each synthetic split; the generator options of config.data (synthetic_small_objects,
+# ...) change the training style's splits only, so the held-out ones stay fixed benchmarks.
+_SYNTHETIC_STYLES = {"val_ood": "out_of_style", "val_detail": "detail"}
 
 def load_entry(entry):
   """Reads the files of one entry into a sample dict (keys: see the module docstring)."""
@@ -120,7 +127,7 @@ def build(config, split):
 
   Args:
     config: the config's `data` section (configs/default.py; at least `name` and `root`).
-    split: "train", "val" or "test"; for synthetic data also "val_ood".
+    split: "train", "val" or "test"; for synthetic data also "val_ood" and "val_detail".
 
   Returns:
     a sequence of sample dicts: `StereoDataset`, or `synthetic.SyntheticDataset`.
@@ -134,20 +141,30 @@ def build(config, split):
   if config.name == "synthetic":
     folders.check_choice(split, SYNTHETIC_SPLITS, "split")
     length = config.synthetic_length if split == "train" else config.synthetic_val_length
+    style = _SYNTHETIC_STYLES.get(split, "train")
+    options = {}
+    if style == "train":
+      options = {
+          "small_objects": config.synthetic_small_objects,
+          "scale_jitter": config.synthetic_scale_jitter,
+          "relief": config.synthetic_relief,
+          "occluders": config.synthetic_occluders,
+      }
     dataset = synthetic.SyntheticDataset(
         seed=config.synthetic_seed + SYNTHETIC_SPLITS.index(split),
         length=length,
         height=config.synthetic_height,
         width=config.synthetic_width,
         max_disp=config.synthetic_max_disp,
-        style="out_of_style" if split == "val_ood" else "train",
+        style=style,
         integer_disparity=config.synthetic_integer_disparity,
         photometry_effects=config.synthetic_photometry,
-        noise_std=config.synthetic_noise_std)
+        noise_std=config.synthetic_noise_std,
+        **options)
     logging.info("Synthetic %s split: %r", split, dataset)
     return dataset
-  if split == "val_ood":
-    raise ValueError(f"split 'val_ood' exists for data.name = 'synthetic' only, not "
+  if split in _SYNTHETIC_STYLES:
+    raise ValueError(f"split {split!r} exists for data.name = 'synthetic' only, not "
                      f"{config.name!r}; use 'val' or 'test'")
   folders.check_choice(split, SPLITS, "split")
   if not config.root:

@@ -18,9 +18,12 @@ disparity in both views); a left pixel is non-occluded ("nocc") if the right pix
 x - d shows the same layer. Camera effects that differ between the views (photometry.py) come
 last, after the ground truth is final.
 
-Styles: "train" (the training and in-style validation style) and "out_of_style" (photographs
+Styles: "train" (the training and in-style validation style), "out_of_style" (photographs
 and procedural families that "train" never uses, and a layout with field kinds, clutter and
-camera heights it never has), for validation that predicts transfer to unseen scenes.
+camera heights it never has), for validation that predicts transfer to unseen scenes, and
+"detail" (held-out photographs on layouts with many small and thin objects and fine relief,
+seen by a mostly matched rig of good cameras), on which StereoSGBM scores about as on real pairs.
+Options of `generate` add small objects, relief, smaller scenes and one-view occluders.
 
 Pixel centres lie at integer coordinates. Every disparity lies in [0, max_disp).
 
@@ -29,17 +32,23 @@ Example:
   dataset = synthetic.SyntheticDataset(seed=0, length=10_000, height=256, width=512, max_disp=96)
 """
 
+import dataclasses
+
 import cv2
 import numpy as np
 
 from srh_jax.data.synthetic import layouts
 from srh_jax.data.synthetic import photometry
+from srh_jax.data.synthetic import shapes
 from srh_jax.data.synthetic import textures
 
 # Style names; each has its texture sources (textures.STYLES) and layout (layouts.LAYOUTS).
 STYLES = tuple(textures.STYLES)
 # Pyramid levels blended on the ground plane (up to 2^(levels - 1) texels per pixel).
 _GROUND_LEVELS = 4
+# Camera effects per style (photometry.PROFILES): the "detail" style's come from a calibrated,
+# matched rig of good cameras.
+PHOTOMETRY = {"train": "full", "out_of_style": "full", "detail": "moderate"}
 
 
 def _layer_texture(rng, style, layer):
@@ -47,13 +56,13 @@ def _layer_texture(rng, style, layer):
   x0, x1, y0, y1 = layer.box
   height, width = y1 - y0, x1 - x0
   if layer.horizon is None:
-    return textures.random_texture(rng, style, height, width)[0]
-  flat = textures.random_texture(rng, style, 384, 384)[0]
+    return textures.random_texture(rng, style, height, width, layer.scale)[0]
+  flat = textures.random_texture(rng, style, 384, 384, layer.scale)[0]
   # Texture coordinates (u, v) of canvas pixel (x, y) on a ground plane seen from above it:
   # u = u0 + a * depth_bottom * (x - xc) / (y - horizon), v = v0 + b * depth_bottom^2 / (y -
   # horizon), a homography; a and b are the texels per pixel at the bottom row.
   depth = y1 - layer.horizon
-  a, b = np.exp(rng.uniform(np.log(0.4), np.log(1.5), 2))
+  a, b = np.exp(rng.uniform(np.log(0.4), np.log(1.5), 2)) / layer.scale
   xc, u0, v0 = rng.uniform(x0, x1), rng.uniform(0, 384), rng.uniform(0, 384)
   to_texture = np.array([[a * depth, u0, -a * depth * xc - u0 * layer.horizon],
                          [0.0, v0, b * depth**2 - v0 * layer.horizon], [0.0, 1.0, -layer.horizon]])
@@ -238,7 +247,11 @@ def generate(seed,
              style="train",
              integer_disparity=False,
              photometry_effects=True,
-             noise_std=2.0):
+             noise_std=2.0,
+             small_objects=None,
+             scale_jitter=None,
+             relief=None,
+             occluders=0.0):
   """Renders one synthetic stereo pair.
 
   Deterministic for given arguments: the random state is seeded from (seed, index, style) only.
@@ -248,19 +261,29 @@ def generate(seed,
     index: non-negative int, the sample's index.
     height, width: image size in pixels (any size).
     max_disp: exclusive upper bound on disparities (e.g. 96).
-    style: "train" or "out_of_style" (held-out texture sources and layout settings).
+    style: "train", "out_of_style" (held-out texture sources and layout settings) or "detail"
+      (held-out photographs, real-scene structure, moderate camera effects).
     integer_disparity: fronto-parallel objects at integer disparities (the ground at an integer
       disparity per row; no walls, no cuboids), so that with photometry_effects=False the right
       view is an exact copy of the left on non-occluded pixels away from anti-aliased edges.
     photometry_effects: apply the view-dependent camera effects of photometry.py; False gives
       the clean renderings, only rounded to uint8.
     noise_std: typical std of the Gaussian sensor noise (grey levels), per view.
+    small_objects, scale_jitter, relief: replace the style's layouts.Layout fields of those names
+      (mean count of extra small and thin objects; chance of a scene drawn at a scale in [1/2,
+      1); chance per object of fine disparity relief); None keeps the style's own (0 for
+      "train" and "out_of_style").
+    occluders: chance that 1-3 patches (4-30 px across) cover one of the views only, as dirt or
+      a near object in front of one camera: the left view's ground truth stays the disparity of
+      the scene behind them, and the left pixels that a patch hides (in the left view, or at
+      their match in the right view) have valid and nocc False.
 
   Returns:
     dict with "left", "right": uint8 (H, W, 3); "disparity": float32 (H, W) left-view disparity in
-    [0, max_disp); "valid": bool (H, W), all True; "nocc": bool (H, W), True where the left
-    pixel is seen in the right view (x - d inside the frame, and the right pixel nearest to it
-    shows the same surface, not a nearer one); "name": str.
+    [0, max_disp); "valid": bool (H, W), True except where an occluder hides the pixel or its
+    match; "nocc": bool (H, W), True where the left pixel is seen in the right view (x - d inside
+    the frame, and the right pixel nearest to it shows the same surface, not a nearer one or an
+    occluder); "name": str.
   """
   if height <= 0 or width <= 0:
     raise ValueError(f"synthetic.generate: height and width must be positive, got {height}x{width}")
@@ -271,27 +294,68 @@ def generate(seed,
         f"synthetic.generate: seed and index must be non-negative, got {seed}, {index}")
   if style not in STYLES:
     raise ValueError(f"synthetic.generate: style = {style!r}; expected one of {STYLES}")
+  if not 0 <= occluders <= 1:
+    raise ValueError(f"synthetic.generate: occluders is a probability, got {occluders}")
   rng = np.random.default_rng([seed, index, STYLES.index(style)])
-  scene = render(rng, layouts.LAYOUTS[style], textures.STYLES[style], height, width, max_disp,
-                 integer_disparity)
+  layout = layouts.LAYOUTS[style]
+  changes = {"small_objects": small_objects, "scale_jitter": scale_jitter, "relief": relief}
+  changes = {key: value for key, value in changes.items() if value is not None}
+  if changes:
+    layout = dataclasses.replace(layout, **changes)
+  scene = render(rng, layout, textures.STYLES[style], height, width, max_disp, integer_disparity)
   disparity, left_ids, right_ids = scene["disparity"], scene["layer_left"], scene["layer_right"]
   # A left pixel is seen in the right view if the right pixel nearest to x - d shows its surface
   # (nearest rather than both neighbours, so that 1-2 px poles and wires are not all occluded).
   x_right = np.arange(width, dtype=np.float32)[None, :] - disparity
   nearest = np.clip(np.rint(x_right).astype(np.int64), 0, width - 1)
-  nocc = (x_right >= 0) & (right_ids[np.arange(height)[:, None], nearest] == left_ids)
+  rows = np.arange(height)[:, None]
+  nocc = (x_right >= 0) & (right_ids[rows, nearest] == left_ids)
+  valid = np.ones((height, width), bool)
+  # Drawn only when enabled, so that pairs without occluders are unchanged.
+  if occluders > 0 and rng.random() < occluders:
+    hidden_left, hidden_right = _occlude(rng, scene["left"], scene["right"],
+                                         textures.STYLES[style])
+    valid &= ~hidden_left & ~(hidden_right[rows, nearest] & (x_right >= 0))
+    nocc &= valid
   if photometry_effects:
-    left, right = photometry.degrade(rng, scene["left"], scene["right"], noise_std)
+    left, right = photometry.degrade(rng, scene["left"], scene["right"], noise_std,
+                                     photometry.PROFILES[PHOTOMETRY[style]])
   else:
     left, right = photometry.to_uint8(scene["left"]), photometry.to_uint8(scene["right"])
   return {
       "left": left,
       "right": right,
       "disparity": disparity,
-      "valid": np.ones((height, width), bool),
+      "valid": valid,
       "nocc": nocc,
       "name": f"synthetic_{style}_{seed}_{index:07d}",
   }
+
+
+def _occlude(rng, left, right, texture_style):
+  """Paints 1-3 textured patches into one view each (in place), in front of everything.
+
+  Returns:
+    (hidden_left, hidden_right): bool (H, W) per view, True where a patch covers the pixel.
+  """
+  height, width = left.shape[:2]
+  hidden = [np.zeros((height, width), bool), np.zeros((height, width), bool)]
+  for _ in range(rng.integers(1, 4)):
+    view = int(rng.random() < 0.5)
+    kind = ("polygon", "ellipse", "box")[rng.integers(3)]
+    mask, corner = shapes.draw(kind, rng, np.exp(rng.uniform(np.log(2.0), np.log(15.0))), height,
+                               width)
+    x0 = int(rng.integers(0, width)) + int(corner[0])
+    y0 = int(rng.integers(0, height)) + int(corner[1])
+    placed = layouts.placed(mask, (x0, y0), width, height)
+    if placed is None:
+      continue
+    (bx0, bx1, by0, by1), mask = placed
+    texture = textures.random_texture(rng, texture_style, by1 - by0, bx1 - bx0)[0]
+    image = (left, right)[view][by0:by1, bx0:bx1]
+    image[mask] = texture[mask]
+    hidden[view][by0:by1, bx0:bx1] |= mask
+  return hidden[0], hidden[1]
 
 
 class SyntheticDataset:

@@ -12,7 +12,9 @@ layer can be rendered into the right view by inverting it (synthetic.py). The la
     with cut-outs, each a plane or a curved field (dome, cylinder, saddle, wave), floating at a
     random depth or standing on the ground plane.
 `Layout` holds the knobs; LAYOUTS["out_of_style"] uses field kinds, clutter and camera heights
-that LAYOUTS["train"] never does.
+that LAYOUTS["train"] never does; LAYOUTS["detail"] has the structure of real scenes (many small
+and thin objects, fine relief on surfaces). Options (Layout.small_objects, relief, scale_jitter)
+add small objects, relief and smaller scenes to any layout.
 
 Example:
   layers = layouts.random_layers(rng, layouts.LAYOUTS["train"], 256, 512, 96, integer=False)
@@ -20,6 +22,7 @@ Example:
 
 import dataclasses
 
+import cv2
 import numpy as np
 
 from srh_jax.data.synthetic import shapes
@@ -28,6 +31,8 @@ from srh_jax.data.synthetic import shapes
 MAX_DX = 0.5
 # Disparities stay this far inside [0, max_disp): bilinear rendering may blend neighbours.
 MARGIN = 0.5
+# Bound on |dD/dx| of the fine relief (Layout.relief), a small part of MAX_DX.
+RELIEF_DX = 0.2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +49,13 @@ class Layout:
     standing_probability: chance that an object stands on the ground (when there is one).
     background_max: the background's disparity stays below this fraction of max_disp.
     wall_probability: chance of a side wall, receding from a frame edge to the background.
+    small_objects: mean number of extra small and thin objects (radius 1.5-12 px; twigs, short
+      wires, pebbles, holes), drawn uniformly from 0 .. 2 * small_objects per scene.
+    relief: chance per object of fine relief, a smooth random disparity bump field (0.2-1.5 px
+      high, 4-24 px across) added to its surface.
+    scale_jitter: chance that a scene is drawn smaller, at a scale log-uniform in [1/2, 1): its
+      objects' sizes, lengths and widths and its textures shrink (disparities do not), as the
+      same layout seen from twice as far with a longer baseline.
   """
   fields: tuple
   shapes: tuple
@@ -53,6 +65,9 @@ class Layout:
   standing_probability: float
   background_max: float
   wall_probability: float
+  small_objects: int = 0
+  relief: float = 0.0
+  scale_jitter: float = 0.0
 
 
 LAYOUTS = {
@@ -77,7 +92,25 @@ LAYOUTS = {
                standing_probability=0.7,
                background_max=0.2,
                wall_probability=0.15),
+    # Real-scene structure: a few large objects among many small and thin parts, fine relief,
+    # low cameras.
+    "detail":
+        Layout(fields=(("plane", 2.0), ("dome", 1.0), ("saddle", 0.5), ("wave", 0.5)),
+               shapes=(("polygon", 2.0), ("ellipse", 1.0), ("box", 1.0), ("cuboid", 2.0),
+                       ("pole", 1.5), ("wire", 1.0), ("fence", 0.7), ("ring", 0.7),
+                       ("frame", 0.7), ("cutout", 1.0)),
+               objects=(6, 14),
+               ground_probability=0.7,
+               horizon=(0.1, 0.45),
+               standing_probability=0.6,
+               background_max=0.3,
+               wall_probability=0.3,
+               small_objects=30,
+               relief=0.6),
 }
+# Shape kinds of the small objects (Layout.small_objects).
+SMALL_SHAPES = (("polygon", 2.0), ("ellipse", 1.5), ("box", 1.0), ("pole", 1.5), ("wire", 1.0),
+                ("ring", 0.5), ("cutout", 0.5))
 
 
 @dataclasses.dataclass
@@ -90,11 +123,13 @@ class Layer:
     disparity: float32 (y1 - y0, x1 - x0), its left-view disparity over the whole box.
     horizon: for the ground plane, its horizon row (its texture is mapped in perspective);
       None for other layers.
+    scale: the scene's scale (Layout.scale_jitter), for its texture's scale.
   """
   box: tuple
   mask: np.ndarray
   disparity: np.ndarray
   horizon: float | None = None
+  scale: float = 1.0
 
 
 def _choose(rng, pairs):
@@ -184,7 +219,7 @@ def _wall(rng, background, height, width, canvas_width, max_disp):
                                                     max_disp - MARGIN))
 
 
-def _placed(mask, origin, canvas_width, height):
+def placed(mask, origin, canvas_width, height):
   """(box, bool mask) of a mask with its pixel (0, 0) at canvas point origin, clipped to the
   canvas; None if nothing of it is left."""
   x0, y0 = int(np.floor(origin[0])), int(np.floor(origin[1]))
@@ -222,18 +257,37 @@ def _cuboid(rng, front, size, anchor, standing, canvas_width, height, low, high)
   ]
   layers = []
   for outline, field in faces:
-    placed = _placed(*shapes.fill(outline, 1), canvas_width, height)
-    if placed is not None:
-      box, mask = placed
+    fitted = placed(*shapes.fill(outline, 1), canvas_width, height)
+    if fitted is not None:
+      box, mask = fitted
       disparity = np.clip(field(*_grid(box)), low, high).astype(np.float32)
       layers.append(Layer(box, mask, disparity))
   return layers
 
 
-def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer):
-  """The layers of one object (none if it falls outside the canvas)."""
+def relief(rng, shape):
+  """A smooth random bump field: float64 (h, w), 0.2-1.5 px high, bumps 4-24 px across, its
+  slope |d/dx| at most RELIEF_DX."""
+  height, width = shape
+  across = np.exp(rng.uniform(np.log(4.0), np.log(24.0)))
+  amplitude = np.exp(rng.uniform(np.log(0.2), np.log(1.5)))
+  grid = rng.standard_normal((int(height / across) + 4, int(width / across) + 4))
+  # Bicubic interpolation of a coarse normal grid: bumps about `across` px apart.
+  field = cv2.resize(grid, (int(np.ceil(grid.shape[1] * across)),
+                            int(np.ceil(grid.shape[0] * across))),
+                     interpolation=cv2.INTER_CUBIC)[:height, :width] * amplitude
+  if width > 1:
+    steepest = np.abs(np.diff(field, axis=1)).max()
+    if steepest > RELIEF_DX:
+      field *= RELIEF_DX / steepest
+  return field
+
+
+def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer, scale=1.0,
+            small=False):
+  """The layers of one object (none if it falls outside the canvas); a small one if `small`."""
   low, high = MARGIN, max_disp - MARGIN
-  kind = _choose(rng, layout.shapes)
+  kind = _choose(rng, SMALL_SHAPES if small else layout.shapes)
   standing = ground is not None and rng.random() < layout.standing_probability
   if standing:
     # On the ground: its lowest row touches the ground at row y_b, just in front of it.
@@ -243,22 +297,28 @@ def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
   else:
     target = rng.uniform(0.03, 0.97) * max_disp
   # Nearer objects look larger, as in a real scene.
-  size = (np.exp(rng.uniform(np.log(0.03), np.log(0.3))) * np.sqrt(height * width) *
-          (0.5 + target / max_disp))
+  if small:
+    size = np.exp(rng.uniform(np.log(1.5), np.log(8.0))) * (0.5 + target / max_disp) * scale
+    # Their poles and wires are twigs: 3-35 % of a full one's length, 1-2 px wide.
+    scale = scale * rng.uniform(0.1, 0.35)
+  else:
+    size = (np.exp(rng.uniform(np.log(0.03), np.log(0.3))) * np.sqrt(height * width) *
+            (0.5 + target / max_disp)) * scale
   x_anchor = rng.uniform(-0.1 * width, width + 0.5 * target)
   centre = (x_anchor, y_b if standing else rng.uniform(-0.1 * height, 1.1 * height))
   if kind == "cuboid":
     if not integer:  # its slanted faces would fold when rounded to integers
-      return _cuboid(rng, target, size, centre, standing, canvas_width, height, low, high)
+      layers = _cuboid(rng, target, size, centre, standing, canvas_width, height, low, high)
+      return [dataclasses.replace(layer, scale=scale) for layer in layers]
     kind = "box"
-  mask, corner = shapes.draw(kind, rng, size, height, width)
+  mask, corner = shapes.draw(kind, rng, size, height, width, scale)
   origin = np.array(centre) + corner
   if standing:
     origin[1] -= corner[1] + mask.shape[0]
-  placed = _placed(mask, origin, canvas_width, height)
-  if placed is None:
+  fitted = placed(mask, origin, canvas_width, height)
+  if fitted is None:
     return []
-  box, mask = placed
+  box, mask = fitted
   if integer:
     field = np.full(mask.shape, float(np.clip(np.round(target), np.ceil(low), np.floor(high))),
                     np.float32)
@@ -269,8 +329,10 @@ def _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
     if standing:
       # Upright in the world: constant along image columns, as its bottom row.
       variation = np.broadcast_to(variation[-1:], mask.shape)
+    if layout.relief > 0 and rng.random() < layout.relief:
+      variation = variation + relief(rng, mask.shape)
     field = fit_field(variation, mask, target, low, high)
-  return [Layer(box, mask, field)]
+  return [Layer(box, mask, field, scale=scale)]
 
 
 def random_layers(rng, layout, height, width, max_disp, integer):
@@ -290,6 +352,10 @@ def random_layers(rng, layout, height, width, max_disp, integer):
     objects from far to near.
   """
   canvas_width = width + int(np.ceil(max_disp))
+  scale = 1.0
+  # Draws only when enabled, so that scenes without the option are unchanged.
+  if layout.scale_jitter > 0 and rng.random() < layout.scale_jitter:
+    scale = float(np.exp(rng.uniform(np.log(0.5), 0.0)))
   low, high = MARGIN, layout.background_max * max_disp
   full = np.ones((height, canvas_width), bool)
   if integer:
@@ -301,18 +367,25 @@ def random_layers(rng, layout, height, width, max_disp, integer):
     # Mostly far, sometimes a nearer wall; slanted up to the whole range across the canvas.
     background = fit_field(slope[0] * xs + slope[1] * ys + 0 * full, full,
                            low + (high - low) * rng.random()**1.5, low, high)
-  layers = [Layer((0, canvas_width, 0, height), full, background)]
+  layers = [Layer((0, canvas_width, 0, height), full, background, scale=scale)]
   # A wall's slope in x would fold when rounded to integers: integer scenes have none.
   if not integer and rng.random() < layout.wall_probability:
-    layers.append(_wall(rng, background, height, width, canvas_width, max_disp))
+    layers.append(dataclasses.replace(_wall(rng, background, height, width, canvas_width,
+                                            max_disp), scale=scale))
   ground = None
   if rng.random() < layout.ground_probability:
     ground = _ground(rng, layout, height, canvas_width, max_disp, integer)
     if ground is not None:
+      ground = dataclasses.replace(ground, scale=scale)
       layers.append(ground)
   objects = []
   for _ in range(rng.integers(*layout.objects)):
-    objects += _object(rng, layout, ground, height, width, canvas_width, max_disp, integer)
+    objects += _object(rng, layout, ground, height, width, canvas_width, max_disp, integer,
+                       scale)
+  if layout.small_objects > 0:
+    for _ in range(rng.integers(0, 2 * layout.small_objects + 1)):
+      objects += _object(rng, layout, ground, height, width, canvas_width, max_disp, integer,
+                         scale, small=True)
   # Far to near (painter's order), so that anti-aliased edges blend over what lies behind them.
   objects.sort(key=lambda layer: float(layer.disparity[layer.mask].mean()))
   return layers + objects

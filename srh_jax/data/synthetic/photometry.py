@@ -7,11 +7,14 @@ a random quality. Half of the pairs come from a matched rig (the second camera h
 one's settings up to a slight gain difference), the others from two independently set cameras,
 the hard case. Noise and specular highlights (at positions that do not follow the disparity)
 are drawn for each view on its own. A few percent of pairs are left clean (rounding only).
+A `Profile` sets how strong the effects are: "full" for the training style, "moderate" (mostly a
+matched rig, rarely JPEG, blur or highlights, a third of the noise) for the "detail" style.
 
 Example:
   left, right = photometry.degrade(rng, left_float, right_float, noise_std=2.0)
 """
 
+import dataclasses
 import functools
 
 import cv2
@@ -23,6 +26,30 @@ CLEAN_PROBABILITY = 0.05
 MATCHED_PROBABILITY = 0.5
 # Chance per view of specular highlights, placed independently in each view.
 HIGHLIGHT_PROBABILITY = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+  """How strong the camera effects are.
+
+  Attributes:
+    matched: chance of a matched rig.
+    highlights: chance per view of specular highlights.
+    jpeg: chance per camera of JPEG compression.
+    blur: chance per camera of defocus blur.
+    noise: factor on the read noise and on the shot noise.
+  """
+  matched: float = MATCHED_PROBABILITY
+  highlights: float = HIGHLIGHT_PROBABILITY
+  jpeg: float = 0.4
+  blur: float = 0.4
+  noise: float = 1.0
+
+
+# "full": the training style's cameras; "moderate": a calibrated, matched rig of good cameras
+# (the "detail" style's).
+PROFILES = {"full": Profile(), "moderate": Profile(matched=0.9, highlights=0.05, jpeg=0.1,
+                                                   blur=0.1, noise=0.35)}
 # Gaussian samples read at a random offset: fresh normals would cost more than rendering the pair.
 _NOISE_BANK_LENGTH = 1 << 22
 _NOISE_BANK_SEED = 20210526
@@ -65,16 +92,17 @@ def _highlights(rng, image):
     image[y0:y1, x0:x1] += (gy[:, None] * gx[None, :])[..., None] * tint
 
 
-def _settings(rng, exposure, noise_std):
+def _settings(rng, exposure, noise_std, profile):
   """One camera's random settings (a dict of the parameters `_view` applies)."""
   return {
       "gain": exposure * np.exp(rng.normal(0, 0.06)) * np.exp(rng.normal(0, 0.04, 3)),
       "vignetting": rng.uniform(0, 1.2) if rng.random() < 0.5 else 0.0,
       "gamma": np.exp(rng.normal(0, 0.12)),
-      "blur": rng.uniform(0.3, 1.2) if rng.random() < 0.4 else 0.0,
-      "read": noise_std * np.exp(rng.normal(0, 0.4)),
-      "shot": rng.uniform(0, 0.15),
-      "jpeg": int(rng.integers(30, 96)) if rng.random() < 0.4 else 0,
+      "blur": rng.uniform(0.3, 1.2) if rng.random() < profile.blur else 0.0,
+      "read": noise_std * np.exp(rng.normal(0, 0.4)) * profile.noise,
+      "shot": rng.uniform(0, 0.15) * profile.noise,
+      "jpeg": int(rng.integers(30, 96)) if rng.random() < profile.jpeg else 0,
+      "highlights": profile.highlights,
   }
 
 
@@ -87,7 +115,7 @@ def _view(rng, image, settings):
   """Degrades one view: float32 (H, W, 3) in [0, 255] -> uint8 (H, W, 3)."""
   height, width = image.shape[:2]
   image = image.copy()
-  if rng.random() < HIGHLIGHT_PROBABILITY:
+  if rng.random() < settings["highlights"]:
     _highlights(rng, image)
   if settings["vignetting"] > 0:
     ys = (np.arange(height, dtype=np.float32) - height / 2) / max(height, width)
@@ -114,7 +142,7 @@ def _view(rng, image, settings):
   return image
 
 
-def degrade(rng, left, right, noise_std):
+def degrade(rng, left, right, noise_std, profile=PROFILES["full"]):
   """Applies camera effects to the two views: a matched rig or two different cameras.
 
   Args:
@@ -122,6 +150,7 @@ def degrade(rng, left, right, noise_std):
     left, right: float32 (H, W, 3) renderings in about [0, 255].
     noise_std: typical std of the Gaussian read noise in grey levels (each camera draws its own
       around it); 0 still leaves shot noise.
+    profile: a Profile, the strength of the effects.
 
   Returns:
     (left, right) uint8 (H, W, 3).
@@ -129,7 +158,7 @@ def degrade(rng, left, right, noise_std):
   if rng.random() < CLEAN_PROBABILITY:
     return to_uint8(left), to_uint8(right)
   exposure = np.exp(rng.normal(0, 0.15))
-  first = _settings(rng, exposure, noise_std)
-  second = _matched(rng, first) if rng.random() < MATCHED_PROBABILITY else _settings(
-      rng, exposure, noise_std)
+  first = _settings(rng, exposure, noise_std, profile)
+  second = _matched(rng, first) if rng.random() < profile.matched else _settings(
+      rng, exposure, noise_std, profile)
   return _view(rng, left, first), _view(rng, right, second)

@@ -15,14 +15,16 @@ KINDS = ("polygon", "ellipse", "box", "pole", "wire", "fence", "ring", "frame", 
 _SHIFT = 4  # subpixel bits for cv2 drawing
 
 
-def draw(kind, rng, size, height, width):
+def draw(kind, rng, size, height, width, scale=1.0):
   """Draws a random shape of a kind as a mask around an anchor point.
 
   Args:
     kind: one of KINDS.
     rng: np.random.Generator.
     size: typical radius in pixels.
-    height, width: canvas size, for the poles' length.
+    height, width: canvas size, for the lengths of poles, wires and fences.
+    scale: factor on those lengths and on the widths of poles, wires and fence bars (at least
+      1 px, the finest line drawn), for scenes drawn smaller than the frame.
 
   Returns:
     (mask, low): mask uint8 (h, w), 1 inside; low (2,) int, the position (x, y) of the mask's
@@ -32,24 +34,26 @@ def draw(kind, rng, size, height, width):
   if kind not in KINDS:
     raise ValueError(f"shapes.draw: unknown shape kind {kind!r}; expected one of {KINDS}")
   if kind == "pole":
-    length = rng.uniform(0.3, 1.2) * height
-    thick = rng.uniform(1, 6)
+    length = rng.uniform(0.3, 1.2) * height * scale
+    thick = max(rng.uniform(1, 6) * scale, 1.0)
     angle = rng.normal(np.pi / 2, 0.08)
     ends = np.array([[0, 0], [length * np.cos(angle), -length * np.sin(angle)]])
     return _polylines([ends], thick)
   if kind == "wire":
-    length = rng.uniform(0.4, 1.5) * width
+    length = rng.uniform(0.4, 1.5) * width * scale
     angle = rng.normal(0, 0.3)
     sag = rng.uniform(0, 0.1) * length
     t = np.linspace(-0.5, 0.5, 24)
     points = np.stack([t * length * np.cos(angle), t * length * np.sin(angle) +
                        sag * (1 - 4 * t**2)], -1)
-    return _polylines([points], rng.uniform(1, 3))
+    return _polylines([points], max(rng.uniform(1, 3) * scale, 1.0))
   if kind == "fence":
     count = rng.integers(4, 14)
     gap = rng.uniform(4, 24)
     thick = rng.uniform(1.5, min(8, gap - 1.5))
-    tall = rng.uniform(0.1, 0.45) * height
+    # Bars stay at least 1 px wide with a gap of at least 1 px between them.
+    gap, thick = max(gap * scale, 3.0), max(thick * scale, 1.0)
+    tall = rng.uniform(0.1, 0.45) * height * scale
     bars = [np.array([[i * gap, 0], [i * gap, -tall]]) for i in range(count)]
     rails = [np.array([[0, -f * tall], [(count - 1) * gap, -f * tall]]) for f in (0.15, 0.85)]
     return _polylines(bars + rails, thick)

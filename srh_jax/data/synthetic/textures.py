@@ -72,6 +72,11 @@ STYLES = {
         Style(photos=("coffee", "coins", "gravel", "text", "china", "flower", "grace_hopper"),
               families=(("dots", 1.0), ("plaid", 1.0), ("mosaic", 1.0)),
               photo_probability=0.6),
+    # Held out from "train" as "out_of_style" is, but well textured: photographs mostly.
+    "detail":
+        Style(photos=("coffee", "coins", "gravel", "china", "flower", "grace_hopper"),
+              families=(("mosaic", 1.0),),
+              photo_probability=0.9),
 }
 
 # 1/f noise bank: periodic images at several spectral slopes, built once per process.
@@ -195,17 +200,18 @@ def _with_grain(rng, texture, amount):
   return texture + np.float32(amount) * noise
 
 
-def _noise_texture_unit(rng, height, width):
+def _noise_texture_unit(rng, height, width, scale=1.0):
   bank = _noise_bank()
   origin = rng.uniform(0, _BANK_TEXTURE, 2)
-  return _warp(bank[rng.integers(_BANK_SIZE)], _similarity(rng, _log_uniform(rng, 1.0, 5.0),
-                                                           origin), height, width, cv2.BORDER_WRAP)
+  return _warp(bank[rng.integers(_BANK_SIZE)],
+               _similarity(rng, _log_uniform(rng, 1.0, 5.0) * scale, origin), height, width,
+               cv2.BORDER_WRAP)
 
 
-def _procedural(rng, family, height, width):
-  """float32 (H, W, 3) texture of one procedural family."""
+def _procedural(rng, family, height, width, scale=1.0):
+  """float32 (H, W, 3) texture of one procedural family, its features `scale` times as large."""
   if family in ("noise", "blobs"):
-    noise = _noise_texture_unit(rng, height, width)
+    noise = _noise_texture_unit(rng, height, width, scale)
     if family == "blobs":
       colours = _colours(rng, 2)
       patch = noise[..., :1] > rng.uniform(-0.5, 0.5)
@@ -224,7 +230,7 @@ def _procedural(rng, family, height, width):
     return _with_grain(rng, ramp, rng.uniform(0.3, 2.0))
   colours = _colours(rng, 2)
   u, v = _grid(height, width, rng)
-  period = np.float32(np.exp(rng.uniform(np.log(3.0), np.log(40.0))))
+  period = np.float32(max(np.exp(rng.uniform(np.log(3.0), np.log(40.0))) * scale, 2.0))
   phase = rng.uniform(0, 1, 2).astype(np.float32)
   fu, fv = u / period + phase[0], v / period + phase[1]
   if family == "stripes":
@@ -251,13 +257,15 @@ def _procedural(rng, family, height, width):
   return _with_grain(rng, colours[0] + t * (colours[1] - colours[0]), rng.uniform(0.5, 4.0))
 
 
-def random_texture(rng, style, height, width):
+def random_texture(rng, style, height, width, scale=1.0):
   """Draws a texture from the sources of a style.
 
   Args:
     rng: np.random.Generator.
     style: a Style (e.g. STYLES["train"]).
     height, width: output size in pixels.
+    scale: factor on the size of its features (photographs minified, noise and patterns finer
+      below 1).
 
   Returns:
     (texture, source): float32 (height, width, 3) RGB in about [0, 255] (not clipped), and the
@@ -265,9 +273,9 @@ def random_texture(rng, style, height, width):
   """
   if rng.random() < style.photo_probability:
     name = style.photos[rng.integers(len(style.photos))]
-    scale = _log_uniform(rng, 0.25, 2.0)
+    scale = _log_uniform(rng, 0.25, 2.0) * scale
     # Minified from a pyramid level, as a camera integrates over each pixel (no aliasing).
-    level = int(np.clip(np.floor(-np.log2(scale)), 0, 2))
+    level = int(np.clip(np.floor(-np.log2(scale)), 0, 3))
     source = photo(name, level)
     origin = rng.uniform(0, source.shape[1]), rng.uniform(0, source.shape[0])
     texture = _warp(source, _similarity(rng, scale * 2**level, origin), height, width,
@@ -276,4 +284,4 @@ def random_texture(rng, style, height, width):
   names, weights = zip(*style.families)
   weights = np.asarray(weights) / np.sum(weights)
   family = names[rng.choice(len(names), p=weights)]
-  return np.asarray(_procedural(rng, family, height, width), np.float32), family
+  return np.asarray(_procedural(rng, family, height, width, scale), np.float32), family

@@ -6,9 +6,9 @@ Per split, on --pairs pairs rendered as datasets.build(config.data, split) rende
 (configs/default.py's data section at --height x --width, disparities below --max_disp):
   surface patches: connected regions of the left disparity map, 4-neighbours joined where their
     disparities differ by at most 1 px (so slanted and curved surfaces stay whole and every jump
-    > 1 px splits); the median and 10th percentile region area (px, over regions), the median
-    area of the region a random pixel lies in (px, over pixels), and the share of regions smaller
-    than 256 px, the area of a 4x4 cell of the 1/4 grid (16x16 px);
+    > 1 px splits); the median and 10th percentile region area (px, over regions), the share of
+    regions smaller than 256 px, the area of a 4x4 cell of the 1/4 grid (16x16 px), and the share
+    of pixels that lie in such regions (%);
   thin parts: pixels of those regions that no 5x5 square inside their region covers (parts at
     most 4 px wide), per 100x100 px;
   disparity gradients: percentiles of |dD/dx| between horizontal neighbours, jumps > 1 px left out;
@@ -22,7 +22,7 @@ Per split, on --pairs pairs rendered as datasets.build(config.data, split) rende
 
 Run (from the repository root; about two minutes on one core):
   PYTHONPATH=. python benchmarks/data_statistics.py
-  PYTHONPATH=. python benchmarks/data_statistics.py --set=synthetic_small_objects=40,synthetic_relief=0.5
+  PYTHONPATH=. python benchmarks/data_statistics.py --set=synthetic_small_objects=20
 The --set fields change config.data for an extra row, "train (--set)", drawn from the train split.
 """
 
@@ -128,7 +128,7 @@ def _row(label, count, per_pair, sgbm=None):
     row.update({
         "median area": np.median(areas),
         "p10 area": np.percentile(areas, 10),
-        "area at a pixel": np.median(cat("pixel_areas")),
+        "px in regions < 16x16": 100 * np.mean(cat("pixel_areas") < CELL_AREA),
         "regions < 16x16": 100 * np.mean(areas < CELL_AREA),
         "thin px /1e4": mean("thin"),
         "|dD/dx| p50": np.percentile(gradients, 50),
@@ -166,9 +166,9 @@ def measure_photos():
   return [image_statistics(textures.photo(name).astype(np.uint8)) for name in textures.PHOTOS]
 
 
-_COLUMNS = ("what", "pairs", "median area", "p10 area", "area at a pixel", "regions < 16x16",
-            "thin px /1e4", "|dD/dx| p50", "p90", "p99", "jumps/row", "edges /1e4", "segment at a pixel",
-            "seg. thin /1e4", "SGBM bad-2", "noc bad-2")
+_COLUMNS = ("what", "pairs", "median area", "p10 area", "regions < 16x16",
+            "px in regions < 16x16", "thin px /1e4", "|dD/dx| p50", "p90", "p99", "jumps/row",
+            "edges /1e4", "segment at a pixel", "seg. thin /1e4", "SGBM bad-2", "noc bad-2")
 
 
 def _format(value):
@@ -197,7 +197,7 @@ def main(argv):
   config.synthetic_max_disp = _MAX_DISP.value
   config.synthetic_val_length = config.synthetic_length = max(_PAIRS.value, 1)
   rows = []
-  for split in _SPLITS.value:
+  for split in [split for split in _SPLITS.value if split]:
     per_pair, sgbm = measure_split(config, split, _PAIRS.value, _MAX_DISP.value)
     rows.append(_row(split, len(per_pair), per_pair, sgbm))
     print(rows[-1], flush=True)

@@ -65,12 +65,12 @@ def get_config():
   config.data.synthetic_noise_std = 2.0  # sensor noise, in uint8 levels
   # Scene options of the training style's splits (train, val, test; the held-out val_ood and
   # val_detail stay fixed); 0 everywhere is the generator's original scenes.
-  # Mean number of extra small and thin objects per scene (radius 1.5-12 px, twigs, short wires).
+  # Mean number of extra small and thin objects per scene (radius 1-12 px, twigs, short wires).
   config.data.synthetic_small_objects = 0
   # Chance that a scene is drawn at a scale in [1/2, 1): smaller objects, thinner parts, finer
   # textures (disparities unchanged).
   config.data.synthetic_scale_jitter = 0.0
-  config.data.synthetic_relief = 0.0  # chance per object of fine disparity relief (0.2-1.5 px)
+  config.data.synthetic_relief = 0.0  # chance per object of fine disparity relief (std 0.2-1.5 px)
   # Chance of 1-3 patches covering one view only; the pixels they hide, or hide the match of,
   # are invalid.
   config.data.synthetic_occluders = 0.0

@@ -326,7 +326,8 @@ def test_relief_varies_disparity_inside_flat_objects_within_the_slope_bound():
         out.append(residual.std())
         assert np.abs(np.diff(layer.disparity, axis=1)).max() <= layouts.MAX_DX + 1e-5
   assert np.median(smooth) < 0.01  # planes (a few clipped at the range's ends)
-  # Bumps 0.2-1.5 px high: well above float rounding, below a pixel-scale step.
+  # Bumps of std 0.2-1.5 px (less where the slope bound scales them): well above float
+  # rounding, below a pixel-scale step.
   assert 0.05 < np.median(rough) < 1.5, np.median(rough)
 
 
@@ -407,8 +408,11 @@ def test_options_at_zero_are_the_original_scenes():
 def test_detail_style_has_more_small_parts_than_train():
   def jumps(style):
     """Mean horizontal disparity jumps > 1 px per row."""
-    return np.mean([(np.abs(np.diff(synthetic.generate(
-        9, i, 96, 128, 32, style=style, photometry_effects=False)["disparity"], axis=1)) > 1).sum(1)
-                    .mean() for i in range(8)])
+    counts = []
+    for index in range(8):
+      disparity = synthetic.generate(9, index, 96, 128, 32, style=style,
+                                     photometry_effects=False)["disparity"]
+      counts.append((np.abs(np.diff(disparity, axis=1)) > 1).sum(axis=1).mean())
+    return np.mean(counts)
 
   assert jumps("detail") > 1.3 * jumps("train")

@@ -49,10 +49,10 @@ class Layout:
     standing_probability: chance that an object stands on the ground (when there is one).
     background_max: the background's disparity stays below this fraction of max_disp.
     wall_probability: chance of a side wall, receding from a frame edge to the background.
-    small_objects: mean number of extra small and thin objects (radius 1.5-12 px; twigs, short
+    small_objects: mean number of extra small and thin objects (radius 1-12 px; twigs, short
       wires, pebbles, holes), drawn uniformly from 0 .. 2 * small_objects per scene.
-    relief: chance per object of fine relief, a smooth random disparity bump field (0.2-1.5 px
-      high, 4-24 px across) added to its surface.
+    relief: chance per object of fine relief, a smooth random disparity bump field (std
+      0.2-1.5 px, bumps 4-24 px across) added to its surface.
     scale_jitter: chance that a scene is drawn smaller, at a scale log-uniform in [1/2, 1): its
       objects' sizes, lengths and widths and its textures shrink (disparities do not), as the
       same layout seen from twice as far with a longer baseline.
@@ -266,7 +266,7 @@ def _cuboid(rng, front, size, anchor, standing, canvas_width, height, low, high)
 
 
 def relief(rng, shape):
-  """A smooth random bump field: float64 (h, w), 0.2-1.5 px high, bumps 4-24 px across, its
+  """A smooth random bump field: float64 (h, w), std 0.2-1.5 px, bumps 4-24 px across, its
   slope |d/dx| at most RELIEF_DX."""
   height, width = shape
   across = np.exp(rng.uniform(np.log(4.0), np.log(24.0)))

@@ -40,7 +40,7 @@ class ConvGRU(nn.Module):
   Each convolution of a concatenation [x, h] runs as the sum of its two halves' convolutions
   (`layers.Conv` of the pair): the input's can be given precomputed, and under oneDNN the
   state's convolution adds the input's as it writes its output, saving XLA a pass over both
-  (measured in docs/benchmarks.md).
+  (measured in docs/performance.md, "Convolution backends").
   """
   features: int
   dtype: Any = jnp.float32

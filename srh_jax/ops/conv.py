@@ -7,7 +7,7 @@
 `conv` and `conv_transpose` follow PyTorch's integer geometry; their custom VJPs keep both
 gradients convolutions in the forward's layout (XLA:CPU otherwise runs the disparity scan's
 backward convolutions as a generic loop nest). The backend ("xla" or "onednn",
-`srh_jax.kernels.onednn`) is chosen by `conv_backend` while tracing. The Flax modules that
+`srh_jax.ops.onednn`) is chosen by `conv_backend` while tracing. The Flax modules that
 hold the kernels are in `srh_jax.models.layers`.
 """
 
@@ -44,7 +44,7 @@ def resolve_conv_backend(name):
   """The backend ("xla" or "onednn") that `conv_backend(name)` would use here.
 
   "auto" is "onednn" where JAX runs on one CPU device and the oneDNN library builds
-  (`srh_jax.kernels.onednn`), else "xla"; "onednn" raises ValueError where it is unusable
+  (`srh_jax.ops.onednn`), else "xla"; "onednn" raises ValueError where it is unusable
   (the library does not build, another platform, or several devices: the calls have no
   sharding rule).
   """
@@ -250,7 +250,7 @@ def _conv_transpose_4x4_s2(x, kernel):
   matrix give all four, which are then interleaved. The same function as the
   stride-dilated form, without its multiplications by inserted zeros; written as a
   product because XLA's CPU backend takes far longer for the kernel gradient of either
-  convolution form (even-sized windows) than for this product's (docs/benchmarks.md).
+  convolution form (even-sized windows) than for this product's (docs/performance.md).
 
   Args:
     x: (B, h, w, Cin).

@@ -4,7 +4,7 @@ XLA:CPU runs convolutions in YNNPACK, which reaches 100-150 GFLOP/s on this mode
 1/4- to 1/16-scale maps on 2 cores. Over the SRH step's convolution shapes oneDNN (which
 PyTorch uses) ran the float32 forwards 1.45x and forward plus gradients 2.0x as fast, and it
 runs bfloat16 ones on the AMX units, which XLA:CPU does not reach
-(benchmarks/results/conv_backends.md, docs/benchmarks.md). `onednn_conv.cc` wraps
+(benchmarks/results/conv_backends.md, docs/performance.md). `onednn_conv.cc` wraps
 oneDNN's forward (also with an addend, its sum post-op), backward-data and backward-weights
 convolutions as FFI handlers; `srh_jax.ops.conv.conv` calls them when the convolution
 backend is "onednn", and `conv.conv_transpose` runs transposed convolutions as backward data.
@@ -21,7 +21,7 @@ else there is built again. A library without the expected symbols makes the back
 (the "auto" backend falls back to XLA's convolutions with a warning). Build it ahead of use (CI
 and installs do; otherwise the first "auto" or "onednn" convolution traced builds it):
 
-  python -m srh_jax.kernels.onednn --build    # prints the library's path, or why it failed
+  python -m srh_jax.ops.onednn --build    # prints the library's path, or why it failed
 """
 
 import argparse
@@ -212,7 +212,7 @@ def conv_backward_weights(x, grad, kernel_shape, stride, padding, dilation):
 def main(argv=None):
   """`--build`: builds and loads the library, prints its path; exit status 1 and the reason
   when it cannot be built."""
-  parser = argparse.ArgumentParser(prog="python -m srh_jax.kernels.onednn",
+  parser = argparse.ArgumentParser(prog="python -m srh_jax.ops.onednn",
                                    description="Builds the oneDNN convolution library.")
   parser.add_argument("--build", action="store_true", required=True,
                       help="build (if not cached) and load the library, print its path")

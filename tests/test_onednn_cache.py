@@ -79,3 +79,21 @@ def test_a_library_without_the_symbols_is_an_oserror(tmp_path):
   subprocess.run(["cc", "-shared", "-fPIC", str(source), "-o", str(library)], check=True)
   with pytest.raises(OSError, match=r"empty.so lacks the symbols \['SrhOnednnConvFwd', "):
     onednn._load(library)
+
+
+@pytest.mark.parametrize("stderr,missing", [
+    ("onednn_conv.cc:27:10: fatal error: oneapi/dnnl/dnnl.hpp: No such file or directory\n"
+     " 27 | #include \"oneapi/dnnl/dnnl.hpp\"\ncompilation terminated.\n", "headers"),
+    ("/usr/bin/ld: cannot find -ldnnl: No such file or directory\n"
+     "collect2: error: ld returned 1 exit status\n", "library"),
+])
+def test_a_missing_onednn_is_one_line_naming_the_install_command(cache, monkeypatch, stderr,
+                                                                 missing):
+  # A compiler that fails as g++ does without libdnnl-dev.
+  monkeypatch.setattr(onednn, "_command", lambda out: [
+      sys.executable, "-c", f"import sys; sys.stderr.write({stderr!r}); sys.exit(1)"])
+  with pytest.raises(OSError) as failed:
+    onednn._verified_path()
+  message = str(failed.value)
+  assert "\n" not in message and f"oneDNN's {missing}" in message
+  assert "apt-get install libdnnl-dev" in message and "ONEDNN_ROOT" in message

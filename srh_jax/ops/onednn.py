@@ -86,6 +86,18 @@ def _intact(path):
           not info.st_mode & 0o022 and recorded == _sha256(path))
 
 
+def _build_error(stderr):
+  """One line on why the compiler failed, naming the command that fixes a missing oneDNN."""
+  fix = ("`sudo apt-get install libdnnl-dev` (Debian/Ubuntu), or set ONEDNN_ROOT to a prefix "
+         "with oneDNN's include/ and lib/")
+  if "dnnl.hpp" in stderr and ("No such file" in stderr or "not found" in stderr):
+    return f"oneDNN's headers (oneapi/dnnl/dnnl.hpp) are not installed: {fix}"
+  if "-ldnnl" in stderr or "cannot find" in stderr:
+    return f"oneDNN's library (libdnnl.so) is not installed: {fix}"
+  errors = [line for line in stderr.splitlines() if "error" in line.lower()] or [""]
+  return f"compiling {_SOURCE.name} failed ({errors[0].strip()[:300]}); {fix}"
+
+
 def _build(path):
   """Compiles `onednn_conv.cc` into the shared library `path` and records its SHA-256 beside
   it (each written atomically)."""
@@ -97,9 +109,7 @@ def _build(path):
     except FileNotFoundError as e:
       raise OSError(f"no C++ compiler {cmd[0]!r} to build {_SOURCE.name} (set $CXX)") from e
     if result.returncode:
-      raise OSError(f"building {_SOURCE.name} failed ({' '.join(_command(path))}):\n"
-                    f"{result.stderr[-2000:]}\noneDNN's headers and library are needed: "
-                    "`apt-get install libdnnl-dev`, or ONEDNN_ROOT=<prefix with include/, lib/>")
+      raise OSError(_build_error(result.stderr))
     digest = pathlib.Path(tmp) / "digest"
     digest.write_text(_sha256(out) + "\n")
     os.replace(out, path)

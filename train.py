@@ -35,9 +35,10 @@ def main(argv):
   except train_loop.Interrupted as e:
     logging.warning("%s", e)
     sys.exit(e.exit_code)
-  except (ValueError, OSError) as e:
-    # A wrong config field, a missing or corrupt data file: the message names it, so it is one
-    # line (exit status 2, as for a wrong flag); the traceback shows with --verbosity=1.
+  except (ValueError, OSError, FloatingPointError) as e:
+    # A wrong config field, a missing or corrupt data file, a run that diverged: the message
+    # names it and what to do, so it is one line (exit status 2, as for a wrong flag); the
+    # traceback shows with --verbosity=1.
     logging.debug("Traceback of the error below", exc_info=True)
     print(f"train.py: error: {e}".replace("\n", " "), file=sys.stderr)
     sys.exit(2)

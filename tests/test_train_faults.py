@@ -150,3 +150,21 @@ def test_bad_config_fields_are_named_before_anything_runs(tmp_path, key, value, 
   with pytest.raises(ValueError, match=match):
     train_loop.train_and_evaluate(_config(1, **{key: value}), str(tmp_path))
   assert not os.listdir(tmp_path)  # refused before the workdir was touched
+
+
+def test_train_py_says_a_diverged_run_in_one_line(tmp_path, monkeypatch, capsys):
+  import train  # the entry point; its flags are parsed here as on its command line
+  message = ("non-finite parameters or BatchNorm statistics after the update at step 1; stopping "
+             "without saving: no checkpoint has been saved; start again with a lower "
+             "config.learning_rate or config.grad_clip_norm set")
+  def diverge(config, workdir):
+    raise FloatingPointError(message)
+  monkeypatch.setattr(train.train_loop, "train_and_evaluate", diverge)
+  train.flags.FLAGS(["train.py", f"--workdir={tmp_path}", "--config=configs/synthetic.py"])
+  try:
+    with pytest.raises(SystemExit) as exited:
+      train.main(["train.py"])
+  finally:
+    train.flags.FLAGS.unparse_flags()
+  assert exited.value.code == 2
+  assert capsys.readouterr().err.strip() == f"train.py: error: {message}"

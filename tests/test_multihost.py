@@ -206,3 +206,17 @@ def test_two_processes_train_as_one_with_the_same_global_batch(runs):
   moved = norm([a - s for a, s in zip(final_one, start)])
   apart = norm([b - a for a, b in zip(final_one, final_two)])
   assert apart < 0.5 * moved, (apart, moved)
+
+
+def test_two_processes_update_the_batchnorm_averages_as_one(runs):
+  """After step 1 (the same parameters and examples in both runs) the running averages are
+  those of the global batch in both, to float32 reduction order: each device's statistics
+  combined over the mesh, not averaged per device. Averaging per-device variances would miss
+  the spread of the two rows' means (at the coarse pyramid branches, a large share)."""
+  single, pair, _, _ = runs
+  stats = lambda run: formats.load_variables(os.path.join(run, "checkpoints", "1"))[0][
+      "batch_stats"]
+  one, two = stats(single), stats(pair)
+  paths = jax.tree_util.tree_flatten_with_path(one)[0]
+  for (path, a), b in zip(paths, jax.tree.leaves(two)):
+    np.testing.assert_allclose(b, a, rtol=2e-5, atol=1e-6, err_msg=jax.tree_util.keystr(path))

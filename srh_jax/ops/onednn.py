@@ -4,7 +4,7 @@ XLA:CPU runs convolutions in YNNPACK, which reaches 100-150 GFLOP/s on this mode
 1/4- to 1/16-scale maps on 2 cores. Over the SRH step's convolution shapes oneDNN (which
 PyTorch uses) ran the float32 forwards 1.45x and forward plus gradients 2.0x as fast, and it
 runs bfloat16 ones on the AMX units, which XLA:CPU does not reach
-(benchmarks/results/conv_backends.md, docs/benchmarks.md). `onednn_conv.cc` wraps
+(benchmarks/results/conv_backends.md, docs/performance.md). `onednn_conv.cc` wraps
 oneDNN's forward (also with an addend, its sum post-op), backward-data and backward-weights
 convolutions as FFI handlers; `srh_jax.ops.conv.conv` calls them when the convolution
 backend is "onednn", and `conv.conv_transpose` runs transposed convolutions as backward data.
@@ -21,7 +21,7 @@ else there is built again. A library without the expected symbols makes the back
 (the "auto" backend falls back to XLA's convolutions with a warning). Build it ahead of use (CI
 and installs do; otherwise the first "auto" or "onednn" convolution traced builds it):
 
-  python -m srh_jax.kernels.onednn --build    # prints the library's path, or why it failed
+  python -m srh_jax.ops.onednn --build    # prints the library's path, or why it failed
 """
 
 import argparse
@@ -86,6 +86,18 @@ def _intact(path):
           not info.st_mode & 0o022 and recorded == _sha256(path))
 
 
+def _build_error(stderr):
+  """One line on why the compiler failed, naming the command that fixes a missing oneDNN."""
+  fix = ("`sudo apt-get install libdnnl-dev` (Debian/Ubuntu), or set ONEDNN_ROOT to a prefix "
+         "with oneDNN's include/ and lib/")
+  if "dnnl.hpp" in stderr and ("No such file" in stderr or "not found" in stderr):
+    return f"oneDNN's headers (oneapi/dnnl/dnnl.hpp) are not installed: {fix}"
+  if "-ldnnl" in stderr or "cannot find" in stderr:
+    return f"oneDNN's library (libdnnl.so) is not installed: {fix}"
+  errors = [line for line in stderr.splitlines() if "error" in line.lower()] or [""]
+  return f"compiling {_SOURCE.name} failed ({errors[0].strip()[:300]}); {fix}"
+
+
 def _build(path):
   """Compiles `onednn_conv.cc` into the shared library `path` and records its SHA-256 beside
   it (each written atomically)."""
@@ -97,9 +109,7 @@ def _build(path):
     except FileNotFoundError as e:
       raise OSError(f"no C++ compiler {cmd[0]!r} to build {_SOURCE.name} (set $CXX)") from e
     if result.returncode:
-      raise OSError(f"building {_SOURCE.name} failed ({' '.join(_command(path))}):\n"
-                    f"{result.stderr[-2000:]}\noneDNN's headers and library are needed: "
-                    "`apt-get install libdnnl-dev`, or ONEDNN_ROOT=<prefix with include/, lib/>")
+      raise OSError(_build_error(result.stderr))
     digest = pathlib.Path(tmp) / "digest"
     digest.write_text(_sha256(out) + "\n")
     os.replace(out, path)
@@ -212,7 +222,7 @@ def conv_backward_weights(x, grad, kernel_shape, stride, padding, dilation):
 def main(argv=None):
   """`--build`: builds and loads the library, prints its path; exit status 1 and the reason
   when it cannot be built."""
-  parser = argparse.ArgumentParser(prog="python -m srh_jax.kernels.onednn",
+  parser = argparse.ArgumentParser(prog="python -m srh_jax.ops.onednn",
                                    description="Builds the oneDNN convolution library.")
   parser.add_argument("--build", action="store_true", required=True,
                       help="build (if not cached) and load the library, print its path")

@@ -248,11 +248,6 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, const ffi::AnyBuff
       std::memcpy(dst, add->untyped_data(), add->size_bytes());
     }
     const int* args = kArgs[kind];
-    // XLA runs independent operations at once, and each oneDNN call already uses every core
-    // (an OpenMP team as large as the machine): two teams at once would oversubscribe the
-    // cores and spin at each other's barriers. So one convolution runs at a time.
-    static std::mutex running;
-    std::lock_guard<std::mutex> one_at_a_time(running);
     plan.conv.execute(stream, {{args[0], src_m}, {args[1], wei_m}, {args[2], dst_m},
                                {DNNL_ARG_SCRATCHPAD, scratch_m}});
     if (kind == kBackwardWeights && plan.reorder) {

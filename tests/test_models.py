@@ -225,47 +225,6 @@ def test_variables_serve_a_different_max_disp(srh_model):
   assert not np.allclose(np.asarray(disp16), np.asarray(disp32))
 
 
-def test_both_views_in_one_pass_are_two_passes_of_one_view(srh_model):
-  """"views" statistics against the release's form: one "batch" call a view, the second
-  starting from the running averages the first updated; features, averages and gradients."""
-  _, variables, left, right, _ = srh_model
-  right = right[:, ::-1] + 0.3  # statistics unlike the left view's
-  feature_vars = {k: variables[k]["feature"] for k in ("params", "batch_stats")}
-  extractor = features.FeatureExtractor()
-
-  def one_pass(params):
-    out, updates = extractor.apply({"params": params, "batch_stats": feature_vars["batch_stats"]},
-                                   jnp.concatenate([left, right], 0), "views",
-                                   mutable=["batch_stats"])
-    return jnp.sum(out[:1] * jnp.cos(out[1:])), (out, updates["batch_stats"])
-
-  def two_passes(params):
-    stats, outs = feature_vars["batch_stats"], []
-    for view in (left, right):
-      out, updates = extractor.apply({"params": params, "batch_stats": stats}, view, "batch",
-                                     mutable=["batch_stats"])
-      stats = updates["batch_stats"]
-      outs.append(out)
-    return jnp.sum(outs[0] * jnp.cos(outs[1])), (jnp.concatenate(outs, 0), stats)
-
-  (value, (out, stats)), grads = jax.jit(jax.value_and_grad(one_pass, has_aux=True))(
-      feature_vars["params"])
-  (value_2, (out_2, stats_2)), grads_2 = jax.jit(jax.value_and_grad(two_passes, has_aux=True))(
-      feature_vars["params"])
-  np.testing.assert_allclose(value, value_2, rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(out), np.asarray(out_2), rtol=1e-4, atol=1e-5)
-  for a, b, c in zip(jax.tree.leaves(stats), jax.tree.leaves(stats_2),
-                     jax.tree.leaves(feature_vars["batch_stats"])):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-  # The averages moved: the two updates happened (a check that cannot pass on unchanged ones).
-  moved = [not np.allclose(np.asarray(a), np.asarray(c)) for a, c in zip(
-      jax.tree.leaves(stats), jax.tree.leaves(feature_vars["batch_stats"]))]
-  assert all(moved)
-  for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_2)):
-    b = np.asarray(b)
-    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-3, atol=1e-3 * np.abs(b).max())
-
-
 def test_rematerialised_features_give_the_same_outputs_statistics_and_gradients(srh_model):
   _, variables, left, _, _ = srh_model
   feature_vars = {k: variables[k]["feature"] for k in ("params", "batch_stats")}
@@ -280,10 +239,10 @@ def test_rematerialised_features_give_the_same_outputs_statistics_and_gradients(
   remats = lambda fn, *args: str(jax.make_jaxpr(fn)(*args)).count("remat2[")
   assert remats(lambda p: loss(p, False)[0], feature_vars["params"]) == 0
   assert remats(lambda p: loss(p, True)[0], feature_vars["params"]) == 28
-  # SRHNet passes the option on to the extractor, which runs once for both views.
+  # SRHNet passes the option on to both views' extractors.
   train_apply = lambda remat: lambda v: srhnet.SRHNet(max_disp=16, remat_features=remat).apply(
       v, left, left, train=True, mutable=["batch_stats"])
-  assert remats(train_apply(True), variables) - remats(train_apply(False), variables) == 28
+  assert remats(train_apply(True), variables) - remats(train_apply(False), variables) == 56
 
   results = {remat: jax.jit(jax.value_and_grad(lambda p, r=remat: loss(p, r), has_aux=True))(
       feature_vars["params"]) for remat in (False, True)}

@@ -3,13 +3,9 @@
 (B, H, W, 3) standardised image -> (B, H/4, W/4, 32) features, H and W >= 256 so that
 the 64-wide pooling window fits at 1/4 scale.
 
-Every BatchNorm takes one of four kinds of statistics (`STATISTICS`), the `statistics`
+Every BatchNorm takes one of three kinds of statistics (`STATISTICS`), the `statistics`
 argument of each call:
 - "batch": training; the batch's own statistics, and the running averages updated;
-- "views": training on both views in one pass, the batch holding the left views and then the
-  right views: each half normalised with its own statistics, and the running averages updated
-  with the left half's and then with the right half's, as two "batch" calls, one a view, do.
-  The same function with half as many convolutions, each on twice the images;
 - "running": evaluation as in the release; the running averages;
 - "per_image": evaluation with each image's own statistics, nothing updated. What training at
   batch 1 computes: there a statistic is one image's, so a network trained so learns with
@@ -40,7 +36,7 @@ def block_mean(x, size):
   return x.reshape(b, h // size, size, w // size, size, c).mean((2, 4))
 
 
-STATISTICS = ("batch", "views", "running", "per_image")
+STATISTICS = ("batch", "running", "per_image")
 _EPSILON = 1e-5
 
 
@@ -69,15 +65,11 @@ class ConvBN(nn.Module):
     padding = self.dilation if self.dilation > 1 else self.padding
     x = layers.Conv(self.features, (self.kernel, self.kernel), self.strides, padding,
                     self.dilation, dtype=self.dtype, name="conv")(x)
-    bn = nn.BatchNorm(use_running_average=statistics not in ("batch", "views"), momentum=0.9,
+    bn = nn.BatchNorm(use_running_average=statistics != "batch", momentum=0.9,
                       epsilon=_EPSILON, dtype=self.dtype, name="bn")
     if statistics == "per_image" and not self.is_initializing():
       params = self.variables["params"]["bn"]
       x = _per_image_norm(x, params["scale"], params["bias"])
-    elif statistics == "views":
-      # One module called twice: the second call reads the averages the first updated.
-      views = x.shape[0] // 2
-      x = jnp.concatenate([bn(x[:views]), bn(x[views:])], 0)
     else:
       x = bn(x)
     return nn.relu(x) if self.relu else x

@@ -164,11 +164,14 @@ class SRHNet(nn.Module):
   def _disparities(self, left, right, train, confidence, log_prob):
     check_inputs(left.shape, right.shape)
     b, h, w, _ = left.shape
-    # Both views in one pass. In training, as in the release, each view gets its own BatchNorm
-    # statistics and update ("views").
-    feats = self.feature(jnp.concatenate([left, right], 0).astype(self._dtype),
-                         "views" if train else self.batch_norm)
-    f_left, f_right = feats[:b], feats[b:]
+    if train:
+      # As in the release, each view gets its own BatchNorm statistics (and update).
+      f_left = self.feature(left.astype(self._dtype), "batch")
+      f_right = self.feature(right.astype(self._dtype), "batch")
+    else:
+      feats = self.feature(jnp.concatenate([left, right], 0).astype(self._dtype),
+                           self.batch_norm)
+      f_left, f_right = feats[:b], feats[b:]
     num_steps = self.max_disp // 4 + 1
     if self.aggregation == "cnn3d":
       costs = self.aggregator(f_left, f_right, num_steps, train)

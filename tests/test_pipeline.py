@@ -91,13 +91,41 @@ def test_restoring_the_state_gives_the_same_next_batches(num_workers):
   state = it.get_state()
   expected = [next(it) for _ in range(2)]
   resumed = pipeline.make_train_iterator(dataset, **kwargs)
-  resumed.set_state(state)
+  pipeline.restore(resumed, state, dataset)
   for want in expected:
     _assert_batches_equal(next(resumed), want)
   if num_workers == 0:
     # A fresh iterator starts elsewhere, so the check above is not vacuous.
     assert not np.array_equal(
         next(pipeline.make_train_iterator(dataset, **kwargs))["left"], expected[0]["left"])
+
+
+def test_a_state_saved_on_other_data_goes_on_at_its_position(caplog):
+  """The generator's options changed between a checkpoint and its resume: the same positions
+  of the sample order, drawn from the new data; a changed sample order is still refused."""
+  old = synthetic.SyntheticDataset(seed=0, length=5, height=32, width=48, max_disp=16)
+  new = synthetic.SyntheticDataset(seed=0, length=5, height=32, width=48, max_disp=16,
+                                   small_objects=3)
+  kwargs = dict(batch_size=1, crop_size=(32, 48), seed=7, augment=_all_augmentations(),
+                num_workers=0, max_disp=16)
+  it = pipeline.make_train_iterator(old, **kwargs)
+  for _ in range(3):
+    next(it)
+  state = it.get_state()
+  # Which records come next: the sample order's positions 3 and 4, i.e. these of the new data.
+  order = pipeline.make_train_iterator(new, **kwargs)
+  expected = [next(order) for _ in range(5)][3:]
+  resumed = pipeline.make_train_iterator(new, **kwargs)
+  with pytest.raises(ValueError, match="DataSource in checkpoint does not match"):
+    resumed.set_state(state)  # grain's own check, which restore answers
+  with caplog.at_level("WARNING"):
+    pipeline.restore(resumed, state, new)
+  assert "training goes on at its position" in caplog.text and "small_objects" in caplog.text
+  for want in expected:
+    _assert_batches_equal(next(resumed), want)
+  reordered = pipeline.make_train_iterator(new, **{**kwargs, "seed": 8})
+  with pytest.raises(ValueError, match="Sampler in checkpoint does not match"):
+    pipeline.restore(reordered, state, new)
 
 
 def test_augmentation_is_a_function_of_the_seed():

@@ -17,9 +17,12 @@ Example:
   it = pipeline.make_train_iterator(train, batch_size=4, crop_size=(256, 576), seed=0,
                                     augment=config.data.augment, num_workers=8, max_disp=192)
   batch = next(it)              # {"left": (4, 256, 576, 3) float32, ...}
-  state = it.get_state()        # ... later: it.set_state(state)
+  state = it.get_state()        # ... later: pipeline.restore(it, state, train)
 """
 
+import json
+
+from absl import logging
 import grain
 import numpy as np
 
@@ -127,3 +130,22 @@ def make_train_iterator(dataset,
       read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=2 * batch_size),
   )
   return iter(loader)
+
+
+def restore(iterator, state, dataset):
+  """Sets `iterator` (of `make_train_iterator` over `dataset`) to `state`, its get_state().
+
+  A state names the data it was saved with (grain compares `repr(dataset)`). Where that is not
+  `dataset`, because the generator's options or the files changed between a checkpoint and its
+  resume, the iterator goes on at the saved position of the same sample order over the new data
+  and a warning names both. Another sample order (number of samples, seed) or worker count is
+  still refused, by grain.
+  """
+  fields = json.loads(state) if isinstance(state, (bytes, str)) else None
+  if isinstance(fields, dict) and fields.get("data_source", repr(dataset)) != repr(dataset):
+    logging.warning("The checkpoint's data iterator was saved on %s; training goes on at its "
+                    "position of the same sample order on %s", fields["data_source"],
+                    repr(dataset))
+    fields["data_source"] = repr(dataset)
+    state = json.dumps(fields, indent=4).encode()
+  iterator.set_state(state)

@@ -250,7 +250,7 @@ def train_and_evaluate(config, workdir):
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=replicated),
                             jax.eval_shape(programs.init, rng))
     state, _, data_state = ckpt.restore(abstract)
-    iterator.set_state(data_state)
+    pipeline.restore(iterator, data_state, train_data)
     logging.info("Resumed from %s at step %d", ckpt.directory, int(state.step))
   else:
     state = programs.init(rng)

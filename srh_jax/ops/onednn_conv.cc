@@ -45,6 +45,10 @@ constexpr int kArgs[4][3] = {{DNNL_ARG_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DST},
 struct Plan {
   dnnl::primitive conv;
   memory::desc src, dst;     // NHWC
+  // Backward weights: the layouts its kernel reads (oneDNN's blocked ones, into which the NHWC
+  // operands are reordered on each call; the NHWC ones where it picks those).
+  memory::desc src_in, dst_in;
+  dnnl::reorder src_reorder, dst_reorder;
   memory::desc weights;      // the primitive's weights (or diff weights) layout
   memory::desc user_weights; // HWIO
   bool reorder;
@@ -109,13 +113,23 @@ std::unique_ptr<Plan> MakePlan(Kind kind, memory::data_type type, const memory::
     plan->weights = bwd.weights_desc();
     plan->scratchpad = bwd.scratchpad_desc();
   } else {
+    // On NHWC operands oneDNN's AVX2 kernel runs at about half the forward's rate; on the
+    // blocked layouts it picks for itself at about the forward's, reorders included.
+    memory::desc any_src(src, type, memory::format_tag::any);
+    memory::desc any_dst(dst, type, memory::format_tag::any);
     dnnl::convolution_backward_weights::primitive_desc bwd(
-        dnnl::convolution_backward_weights::desc(algo, src_md, any_wei, dst_md, strides,
+        dnnl::convolution_backward_weights::desc(algo, any_src, any_wei, any_dst, strides,
                                                  dilates, pad_l, pad_r),
         attr, eng, fwd);
     plan->conv = dnnl::convolution_backward_weights(bwd);
     plan->weights = bwd.diff_weights_desc();
     plan->scratchpad = bwd.scratchpad_desc();
+    plan->src_in = bwd.src_desc();
+    plan->dst_in = bwd.diff_dst_desc();
+    if (plan->src_in != src_md)
+      plan->src_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(eng, src_md, eng, plan->src_in));
+    if (plan->dst_in != dst_md)
+      plan->dst_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(eng, dst_md, eng, plan->dst_in));
   }
   plan->reorder = plan->weights != user_wei;
   if (plan->reorder) {
@@ -233,6 +247,19 @@ ffi::Error Run(Kind kind, ffi::AnyBuffer a, ffi::AnyBuffer b, const ffi::AnyBuff
     if (scratch.size() < plan.scratchpad.get_size()) scratch.resize(plan.scratchpad.get_size());
     memory src_m(plan.src, eng, src);
     memory dst_m(plan.dst, eng, dst);
+    thread_local std::vector<char> src_blocked, dst_blocked;
+    if (kind == kBackwardWeights && plan.src_in != plan.src) {
+      if (src_blocked.size() < plan.src_in.get_size()) src_blocked.resize(plan.src_in.get_size());
+      memory blocked_m(plan.src_in, eng, src_blocked.data());
+      plan.src_reorder.execute(stream, src_m, blocked_m);
+      src_m = blocked_m;
+    }
+    if (kind == kBackwardWeights && plan.dst_in != plan.dst) {
+      if (dst_blocked.size() < plan.dst_in.get_size()) dst_blocked.resize(plan.dst_in.get_size());
+      memory blocked_m(plan.dst_in, eng, dst_blocked.data());
+      plan.dst_reorder.execute(stream, dst_m, blocked_m);
+      dst_m = blocked_m;
+    }
     memory user_w(plan.user_weights, eng, wei);
     memory wei_m = user_w;
     std::shared_ptr<const Reordered> reordered;  // read weights: kept alive while in use

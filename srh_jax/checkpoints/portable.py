@@ -5,13 +5,14 @@
   python train.py --config=configs/campaign.py --workdir=WORKDIR      # goes on from that step
 
 `save` packs the workdir's latest checkpoint: the step, the parameters and BatchNorm statistics
-rounded to 24-bit floats (16 bits of mantissa: 1.5e-5 relative, below a hundredth of an Adam
-step at 1e-5 for weights of size 0.01 and up), Adam's second moment in bfloat16, the config, the
-data iterator's position and the run's metrics.jsonl and eval_metrics.jsonl. Adam's first moment
-(a mean over the last ten or so gradients) is left out: it starts again from zero, while the
-step count and so the learning-rate schedule go on. About 23 MB for SRH-Net, against 56 MB for
-the float32 checkpoint. `restore` writes it back as a training checkpoint of a new workdir, from
-which train.py resumes with the batches the run would have drawn next.
+rounded to 24-bit floats (15 stored mantissa bits: an error of at most 2^-16 = 1.5e-5 of the
+value, for a weight of 0.01 1.5 % of one Adam step at the campaign's lowest rate, 1e-5), Adam's
+second moment in bfloat16, the config, the data iterator's position and the run's metrics.jsonl
+and eval_metrics.jsonl. Adam's first moment (a mean over the last ten or so gradients) is left
+out: it starts again from zero, while the step count and so the learning-rate schedule go on.
+About 16 MiB for SRH-Net (zlib on the byte planes), against 56 MB for the float32 checkpoint.
+`restore` writes it back as a training checkpoint of a new workdir, from which train.py resumes
+with the batches the run would have drawn next.
 """
 
 import argparse

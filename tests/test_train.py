@@ -146,7 +146,7 @@ def test_init_checkpoint_loads_the_variables_of_another_run(reference_run, tmp_p
 def test_a_missing_init_checkpoint_is_named_before_any_model_work(tmp_path):
   config = _tiny_config(num_samples=1)
   config.init_checkpoint = str(tmp_path / "nowhere")
-  with pytest.raises(FileNotFoundError, match="config.init_checkpoint = .*nowhere.* does not"):
+  with pytest.raises(FileNotFoundError, match="config.init_checkpoint .*nowhere.* does not exist"):
     train_loop.check_config(config)
 
 

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from absl import logging as absl_logging
 
 from srh_jax.checkpoints import formats
 from srh_jax.train import loop as train_loop
@@ -161,10 +162,13 @@ def test_train_py_says_a_diverged_run_in_one_line(tmp_path, monkeypatch, capsys)
     raise FloatingPointError(message)
   monkeypatch.setattr(train.train_loop, "train_and_evaluate", diverge)
   train.flags.FLAGS(["train.py", f"--workdir={tmp_path}", "--config=configs/synthetic.py"])
+  handler = absl_logging.get_absl_handler()
+  filters = list(handler.filters)  # main installs logs.quiet_libraries' filter on it
   try:
     with pytest.raises(SystemExit) as exited:
       train.main(["train.py"])
   finally:
     train.flags.FLAGS.unparse_flags()
+    handler.filters = filters
   assert exited.value.code == 2
   assert capsys.readouterr().err.strip() == f"train.py: error: {message}"

@@ -99,8 +99,9 @@ def test_nocc_is_false_where_the_left_pixel_maps_outside_the_right_frame(style):
     assert not sample["nocc"][outside].any()
 
 
-def test_slanted_and_curved_surfaces_warp_close_to_left_view():
-  sample = synthetic.generate(11, 0, 128, 256, 64, photometry_effects=False)
+def _assert_right_view_warps_to_left(sample):
+  """The right view sampled at x - disparity is the left view on non-occluded pixels, and
+  far closer to it than the right view unshifted."""
   left = sample["left"].astype(np.float32)
   # Keep pixels whose 3x3 neighbourhood is non-occluded: bilinear sampling mixes neighbours.
   inner = cv2.erode(sample["nocc"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -110,6 +111,11 @@ def test_slanted_and_curved_surfaces_warp_close_to_left_view():
   assert inner.mean() > 0.3
   assert np.median(error) < 2.0
   assert np.median(error) * 4 < np.median(no_shift)
+
+
+def test_slanted_and_curved_surfaces_warp_close_to_left_view():
+  _assert_right_view_warps_to_left(
+      synthetic.generate(11, 0, 128, 256, 64, photometry_effects=False))
 
 
 def test_the_two_views_agree_on_the_disparity_of_curved_surfaces():
@@ -334,14 +340,7 @@ def test_relief_varies_disparity_inside_flat_objects_within_the_slope_bound():
 def test_relief_and_small_objects_keep_the_two_views_consistent():
   sample = synthetic.generate(11, 0, 128, 256, 64, photometry_effects=False, small_objects=20,
                               relief=1.0, scale_jitter=1.0)
-  left = sample["left"].astype(np.float32)
-  inner = cv2.erode(sample["nocc"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-  error = np.abs(_warp_right_to_left(sample["right"], sample["disparity"]) - left)[inner]
-  no_shift = np.abs(
-      _warp_right_to_left(sample["right"], np.zeros_like(sample["disparity"])) - left)[inner]
-  assert inner.mean() > 0.3
-  assert np.median(error) < 2.0
-  assert np.median(error) * 4 < np.median(no_shift)
+  _assert_right_view_warps_to_left(sample)
 
 
 def test_scale_jitter_shrinks_objects():

@@ -1,7 +1,7 @@
-"""Latency and peak memory of srh-predict and StereoSGBM on one CPU at common image sizes.
+"""Latency and peak memory of srh-predict, StereoSGBM and the release on one CPU at common sizes.
 
   PYTHONPATH=. python benchmarks/latency.py [--sizes=480x640,720x1280,1080x1920] \
-      [--checkpoint=WEIGHTS] [--out=benchmarks/results/latency.md]
+      [--checkpoint=WEIGHTS] [--release_dir=SRHNET] [--out=benchmarks/results/latency.md]
 
 Each size gets a procedural pair (`synthetic.generate`, train style, photometry on) whose
 disparities span [0, width / 8), about what a rig with a 10-12 cm baseline sees at a few
@@ -11,13 +11,15 @@ in a fresh process, as a user would run it:
 - `srh-predict` at its defaults (the weights' max_disp, scale 1), `--npy`;
 - `srh-predict --max_disp auto --scale auto` (the range from the matches, downscaled to the
   weights' range where it is over 1.5x that);
-- StereoSGBM (`srh_jax.evaluation.baselines.sgbm`, max_disp the pair's true range).
+- StereoSGBM (`srh_jax.evaluation.baselines.sgbm`, max_disp the pair's true range);
+- with --release_dir, the authors' PyTorch release (`benchmarks/vs_release.py`'s worker, random
+  weights: time does not depend on them) on the image padded to a multiple of 16, as its
+  test_img.py pads, at the max_disp srh-predict's defaults use, float32, 2 threads.
 
 Seconds per pair: srh-predict's own report of the second pair (reading the images, the range
-and the network; compilation is in the first), and SGBM's second call. Peak RSS: the process's
-(`os.wait4`'s ru_maxrss), compilation included. The table goes to stdout and --out.
-The authors' PyTorch release is not in this table (benchmarks/vs_release.py compares against
-it at the model's level).
+and the network; compilation is in the first), SGBM's second call and the release's second
+forward pass (the network alone: no image reading). Peak RSS: the process's (`os.wait4`'s
+ru_maxrss, or the release worker's own getrusage), compilation included. The table goes to stdout and --out.
 """
 
 import argparse
@@ -31,6 +33,7 @@ import time
 import cv2
 
 from benchmarks import common
+from benchmarks import vs_release
 from srh_jax.checkpoints import pretrained
 from srh_jax.data import synthetic
 
@@ -66,6 +69,7 @@ def main(argv=None):
                       default="480x640,720x1280,1080x1920")
   parser.add_argument("--checkpoint", default=str(pretrained.WEIGHTS))
   parser.add_argument("--out", default="benchmarks/results/latency.md")
+  parser.add_argument("--release_dir", help="checkout of hongzhidu/SRHNet (models/SHRNet.py)")
   args = parser.parse_args(argv)
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -83,6 +87,7 @@ def main(argv=None):
       cli = [sys.executable, "-m", "srh_jax.cli", os.path.join(folder, "left"),
              os.path.join(folder, "right"), "--checkpoint", args.checkpoint, "--npy", "--out",
              os.path.join(folder, "out")]
+      default_max_disp = None
       ways = {"srh-predict": cli, "srh-predict --max_disp auto --scale auto":
               cli + ["--max_disp", "auto", "--scale", "auto"]}
       for way, command in ways.items():
@@ -90,6 +95,7 @@ def main(argv=None):
         last = [line for line in out.splitlines() if line.startswith("b: ")][-1]
         seconds = float(re.search(r"([\d.]+) s$", last).group(1))
         max_disp = re.search(r"max_disp (\d+)", last).group(1)
+        default_max_disp = default_max_disp or int(max_disp)
         rows.append(f"| {width}x{height} | {way} | {max_disp} | {seconds:.2f} | "
                     f"{rss / common.GIB:.2f} | {wall:.0f} |")
         print(rows[-1], flush=True)
@@ -100,6 +106,17 @@ def main(argv=None):
       rows.append(f"| {width}x{height} | StereoSGBM | {-(-top // 16) * 16} | {seconds:.2f} | "
                   f"{rss / common.GIB:.2f} | {wall:.0f} |")
       print(rows[-1], flush=True)
+      if args.release_dir:
+        config = {"release_dir": os.path.abspath(args.release_dir), "mode": "eval",
+                  "threads": 2, "warmup": 1, "runs": 1, "max_disp": default_max_disp,
+                  "height": -(-height // 16) * 16, "width": -(-width // 16) * 16}
+        result = vs_release.measure("release", config, timeout=1800)
+        if "error" in result:
+          raise RuntimeError(f"the release at {width}x{height}: {result['error']}")
+        rows.append(f"| {width}x{height} | release (PyTorch, {config['width']}x"
+                    f"{config['height']}) | {default_max_disp} | {result['wall_s']:.2f} | "
+                    f"{result['peak_rss_bytes'] / common.GIB:.2f} | - |")
+        print(rows[-1], flush=True)
   machine = common.machine()
   lines = [common.report_header("benchmarks/latency.py", argv), "",
            f"{machine['cpu']}, {machine['cores']} cores; load average "

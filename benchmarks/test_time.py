@@ -1,7 +1,8 @@
 """Test-time options of `srh_jax.predict` on procedural validation pairs: window and scale.
 
-  PYTHONPATH=. python benchmarks/test_time.py [--checkpoint=WEIGHTS] [--split=val_ood] \
-      [--num_images=16] [--radii=0,4] [--scales=1,1.5,1+1.5] [--out=benchmarks/results/test_time.md]
+  PYTHONPATH=. python benchmarks/test_time.py [--checkpoint=WEIGHTS] [--config=pretrain] \
+      [--split=val_ood] [--num_images=16] [--radii=0,4] [--scales=1,1.5,1+1.5] \
+      [--out=benchmarks/results/test_time.md]
 
 Radius 0 is the release's soft-argmin d = sum_k k p_k over the whole distribution p_k,
 k = 0 .. D (regression="volume"). Radius r > 0 is regression="window": the soft-argmin over
@@ -11,7 +12,8 @@ the pair resized by s, the range D * s, the disparity resized back and divided b
 is `scale=(s1, s2)`, each pixel from the factor whose distribution is narrowest. Every
 (scale, radius) pair is scored on the same pairs with the same weights (default: the shipped
 ones), pooled over the valid pixels with gt < D of the split's first --num_images pairs of
-configs/pretrain.py's data, with the seconds per pair on this machine. Prints a table and
+configs/CONFIG.py's data (pretrain's val draws the plain train style, campaign's val the
+real-scale scene options), with the seconds per pair on this machine. Prints a table and
 appends it to --out.
 """
 
@@ -19,13 +21,13 @@ import argparse
 import contextlib
 import datetime
 import functools
+import importlib
 import os
 import time
 
 import numpy as np
 
 from benchmarks import common
-from configs import pretrain
 from srh_jax.checkpoints import formats
 from srh_jax.checkpoints import pretrained
 from srh_jax.data import datasets
@@ -51,6 +53,8 @@ def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--checkpoint", default=str(pretrained.WEIGHTS),
                       help="weights file, training workdir or step folder (default: shipped)")
+  parser.add_argument("--config", default="pretrain", choices=("pretrain", "campaign"),
+                      help="the configs/ module whose data splits are scored")
   parser.add_argument("--split", default="val_ood")
   parser.add_argument("--num_images", type=int, default=16)
   parser.add_argument("--radii", type=common.csv(int), default="0,4",
@@ -60,7 +64,7 @@ def main(argv=None):
                       help="comma-separated test-time scales; s1+s2: several, picked per pixel")
   parser.add_argument("--out", default="benchmarks/results/test_time.md")
   args = parser.parse_args(argv)
-  config = pretrain.get_config()
+  config = importlib.import_module(f"configs.{args.config}").get_config()
   config.data.synthetic_val_length = args.num_images  # pair i is the same at any length
   dataset = datasets.build(config.data, args.split)
   samples = [dataset[i] for i in range(args.num_images)]
@@ -88,7 +92,8 @@ def main(argv=None):
                   f"{m['bad2']:.1f} | {m['bad3']:.1f} | {seconds:.2f} |")
       print(rows[-1], flush=True)
   table = "\n".join([
-      f"### {args.split}, first {args.num_images} pairs, {os.path.relpath(args.checkpoint)} "
+      f"### {args.split} of configs/{args.config}.py, first {args.num_images} pairs, "
+      f"{os.path.relpath(args.checkpoint)} "
       f"({datetime.date.today().isoformat()})", "",
       "| scale | window | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | s / pair |",
       "|---:|---|---:|---:|---:|---:|---:|", *rows, ""])

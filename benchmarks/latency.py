@@ -19,7 +19,8 @@ in a fresh process, as a user would run it:
 Seconds per pair: srh-predict's own report of the second pair (reading the images, the range
 and the network; compilation is in the first), SGBM's second call and the release's second
 forward pass (the network alone: no image reading). Peak RSS: the process's (`os.wait4`'s
-ru_maxrss, or the release worker's own getrusage), compilation included. The table goes to stdout and --out.
+ru_maxrss, or the release worker's own getrusage), compilation included. The table goes to
+stdout and --out.
 """
 
 import argparse

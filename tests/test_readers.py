@@ -1,6 +1,11 @@
 """Tests for srh_jax.data.readers: files written byte by byte here, then read back."""
 
+import errno
+import os
+import pathlib
+import re
 import struct
+import tracemalloc
 import zlib
 
 import cv2
@@ -315,3 +320,259 @@ def test_read_calib_crlf_and_binary(tmp_path):
   (tmp_path / "binary.txt").write_bytes(b"cam0=\xff\xfe")
   with pytest.raises(readers.FormatError, match="binary.txt: not a text file .byte 5"):
     readers.read_calib(tmp_path / "binary.txt")
+
+
+KITTI = np.array([[0, 256, 512, 0, 1000, 65535, 7], [3, 0, 0, 9, 12, 400, 1]], np.uint16)
+
+
+def _kitti_png():
+  return cv2.imencode(".png", KITTI)[1].tobytes()
+
+
+def _with_ihdr_size(data, width, height):
+  ihdr = b"IHDR" + struct.pack(">II", width, height) + data[24:29]
+  return data[:12] + ihdr + struct.pack(">I", zlib.crc32(ihdr)) + data[33:]
+
+
+@pytest.mark.parametrize("length", [0x7FFFFFF0, 0xFFFFFFFF])
+def test_png_forged_chunk_length_is_refused_before_any_allocation(tmp_path, monkeypatch, length):
+  data = _kitti_png()
+  path = tmp_path / "forged.png"
+  path.write_bytes(data[:33] + struct.pack(">I", length) + b"tEXtComment\0x" + data[33:])
+
+  def no_decoding(*args):
+    raise AssertionError("the decoder was reached")
+  monkeypatch.setattr(readers.cv2, "imdecode", no_decoding)
+  tracemalloc.start()
+  try:
+    with pytest.raises(readers.FormatError, match=rf"forged.png: .*the tEXt chunk at byte 33 "
+                       rf"claims {length} bytes"):
+      readers.read_kitti_disparity(path)
+    peak = tracemalloc.get_traced_memory()[1]
+  finally:
+    tracemalloc.stop()
+  assert peak < 4 << 20, peak
+
+
+@pytest.mark.parametrize("kind", [b"acTL", b"fcTL", b"fdAT"], ids=bytes.decode)
+def test_png_animation_chunks_are_refused(tmp_path, kind):
+  # acTL: 2 frames, played forever; the others' fields do not matter, only their names.
+  body = {b"acTL": struct.pack(">II", 2, 0), b"fcTL": bytes(26), b"fdAT": bytes(8)}[kind]
+  data = _kitti_png()
+  idat = data.index(b"IDAT") - 4
+  (tmp_path / "anim.png").write_bytes(data[:idat] + _png_chunk(kind, body) + data[idat:])
+  with pytest.raises(readers.FormatError, match=f"anim.png: an animated PNG .it has an "
+                     f"{kind.decode()} chunk.; expected a single still image"):
+    readers.read_kitti_disparity(tmp_path / "anim.png")
+
+
+@pytest.mark.parametrize("width, height, found", [
+    (7, 1, "more"), (7, 3, "only 30 bytes"), (6, 2, "more"), (8, 2, "only 30 bytes")])
+def test_png_ihdr_is_checked_against_the_image_data(tmp_path, width, height, found):
+  # A 16-bit grey row is a filter byte and 2 bytes a pixel: the 7x2 original inflates to 30.
+  path = tmp_path / "edited.png"
+  path.write_bytes(_with_ihdr_size(_kitti_png(), width, height))
+  expected = height * (1 + 2 * width)
+  with pytest.raises(readers.FormatError, match=rf"edited.png: the PNG header's {width}x{height} "
+                     rf"16-bit colour type 0 image holds {expected} bytes of scanlines; its image "
+                     rf"data inflates to {found}"):
+    readers.read_kitti_disparity(path)
+
+
+def test_png_ihdr_width_edit_on_a_binary_mask(tmp_path):
+  mask = (np.arange(35).reshape(5, 7) % 3 == 0).astype(np.uint8)
+  data = cv2.imencode(".png", mask)[1].tobytes()
+  (tmp_path / "mask.png").write_bytes(data)
+  np.testing.assert_array_equal(readers.read_mask(tmp_path / "mask.png"), mask)
+  (tmp_path / "wide.png").write_bytes(_with_ihdr_size(data, 8, 5))
+  with pytest.raises(readers.FormatError, match="wide.png: the PNG header's 8x5 8-bit colour type 0"
+                     " image holds 45 bytes"):
+    readers.read_mask(tmp_path / "wide.png")
+
+
+def _adam7_png(image):
+  """A non-filtered Adam7 PNG of an 8-bit grey image, built pass by pass from the standard."""
+  passes = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2),
+            (0, 1, 1, 2))
+  raw = b"".join(b"\0" + row.tobytes() for x0, y0, dx, dy in passes
+                 for row in image[y0::dy, x0::dx] if row.size)
+  ihdr = struct.pack(">IIBBBBB", image.shape[1], image.shape[0], 8, 0, 0, 0, 1)
+  return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) +
+          _png_chunk(b"IDAT", zlib.compress(raw)) + _png_chunk(b"IEND", b"")), len(raw)
+
+
+def test_png_interlaced_reads_exactly_and_is_counted_over_the_passes(tmp_path):
+  image = np.arange(11 * 6, dtype=np.uint8).reshape(6, 11) * 3
+  data, size = _adam7_png(image)
+  # Passes of a 11x6 image: 2x1, 1x1, 3x1, 3x2, 6x1, 5x3, 11x3 pixels, each row a filter byte more.
+  assert size == 3 + 2 + 4 + 8 + 7 + 18 + 36
+  (tmp_path / "adam7.png").write_bytes(data)
+  np.testing.assert_array_equal(readers.read_mask(tmp_path / "adam7.png"), image)
+  (tmp_path / "short.png").write_bytes(_with_ihdr_size(_adam7_png(image[:5])[0], 11, 6))
+  with pytest.raises(readers.FormatError, match="short.png: the PNG header's 11x6 8-bit colour "
+                     "type 0 interlaced image holds 78 bytes of scanlines"):
+    readers.read_mask(tmp_path / "short.png")
+
+
+@pytest.mark.parametrize("edit, match", ids=["unknown critical", "no IEND", "checksum",
+                                              "split IDAT", "second IHDR"], argvalues=[
+    (lambda d, i: d[:i] + _png_chunk(b"ABCD", b"") + d[i:], "a ABCD chunk at byte 33, a critical "
+     "chunk this reader does not know"),
+    (lambda d, i: d[:d.rindex(b"IEND") - 4], "truncated PNG: it ends at byte .* before its IEND"),
+    (lambda d, i: d[:i + 8] + bytes([d[i + 8] ^ 1]) + d[i + 9:], "the IDAT chunk at byte 33 fails "
+     "its checksum"),
+    (lambda d, i: d[:i] + _png_chunk(b"IDAT", b"") + _png_chunk(b"tEXt", b"a\0b") + d[i:],
+     "IDAT chunks are not one run"),
+    (lambda d, i: d[:i] + _png_chunk(b"IHDR", d[16:29]) + d[i:], "a IHDR chunk at byte 33"),
+])
+def test_png_structure_is_walked(tmp_path, edit, match):
+  data = _kitti_png()
+  (tmp_path / "s.png").write_bytes(edit(data, data.index(b"IDAT") - 4))
+  with pytest.raises(readers.FormatError, match="s.png: .*" + match):
+    readers.read_kitti_disparity(tmp_path / "s.png")
+
+
+# The first float stored (the bottom row's first) has the bytes 0A 00 80 3F: its first byte is LF.
+LF_FIRST = np.array([[1.0, 2.0, 3.0], [np.frombuffer(b"\n\x00\x80?", "<f4")[0], 5.0, 6.0]],
+                    np.float32)
+
+
+def _pfm_data(array):
+  return np.flipud(array).astype("<f4").tobytes()
+
+
+def test_pfm_crlf_header_one_byte_short_is_truncated(tmp_path):
+  path = tmp_path / "short.pfm"
+  path.write_bytes(b"Pf\r\n3 2\r\n-1.0\r\n" + _pfm_data(DATA)[:-1])
+  with pytest.raises(readers.FormatError, match=r"short.pfm: truncated PFM file: a 3x2x1 float32 "
+                     r"image needs 39 bytes, the file has 38"):
+    readers.read_pfm(path)
+
+
+def test_pfm_lone_cr_header(tmp_path):
+  path = tmp_path / "cr.pfm"
+  path.write_bytes(b"Pf\r3 2\r-1.0\r" + _pfm_data(LF_FIRST))
+  np.testing.assert_array_equal(readers.read_pfm(path), LF_FIRST)  # CR, then data from its LF
+  path.write_bytes(b"Pf\r3 2\r-1.0\r" + _pfm_data(LF_FIRST) + b"\0")
+  with pytest.raises(readers.FormatError, match="cr.pfm: the PFM file has 37 bytes, 1 more than"):
+    readers.read_pfm(path)
+  # One line: CR LF is the only line end, so it ends the header.
+  path.write_bytes(b"Pf 3 2 -1.0\r\n" + _pfm_data(LF_FIRST))
+  np.testing.assert_array_equal(readers.read_pfm(path), LF_FIRST)
+  path.write_bytes(b"Pf\n3 2\r\n-1.0\n" + _pfm_data(DATA))
+  with pytest.raises(readers.FormatError, match="cr.pfm: bad PFM header .*mixed line ends"):
+    readers.read_pfm(path)
+
+
+def _jpeg(**params):
+  image = cv2.resize(np.random.default_rng(3).integers(0, 256, (6, 8, 3), np.uint8), (64, 48))
+  flags = {"progressive": cv2.IMWRITE_JPEG_PROGRESSIVE, "rst": cv2.IMWRITE_JPEG_RST_INTERVAL}
+  encoded = cv2.imencode(".jpg", image, [v for k, n in params.items() for v in (flags[k], n)])[1]
+  return encoded.tobytes()
+
+
+def _sof_size(data, width, height):
+  sof = next(i for i in range(2, len(data)) if data[i] == 0xFF and data[i + 1] in (0xC0, 0xC2))
+  return data[:sof + 5] + struct.pack(">HH", height, width) + data[sof + 9:]
+
+
+@pytest.mark.parametrize("params", [{}, {"progressive": 1}, {"rst": 2}])
+def test_jpeg_frame_is_checked_against_its_scans(tmp_path, params):
+  data = _jpeg(**params)
+  (tmp_path / "ok.jpg").write_bytes(data)
+  decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # BGR
+  np.testing.assert_array_equal(readers.read_image(tmp_path / "ok.jpg"), decoded[..., ::-1])
+  scan = data.rindex(b"\xff\xda")
+  little = "truncated or corrupt JPEG: scan .* (holds too little data|has .* restart intervals)"
+  for name, edited, match in (
+      ("huge", _sof_size(data, 16384, 16384), little + ".*16384x16384"),
+      ("taller", _sof_size(data, 64, 64), little),
+      ("cut", data[:(scan + len(data)) // 2] + b"\xff\xd9", little),
+      ("padded", data[:-2] + b"\x01\x02" + data[-2:], "corrupt JPEG: scan .* holds 2 bytes more "),
+      ("shorter", _sof_size(data, 64, 32), "(truncated or )?corrupt JPEG: scan .*(more than|"
+       "restart intervals)"),
+      ("budget", _sof_size(data, 65535, 65535), "the JPEG header claims 65535x65535 pixels")):
+    (tmp_path / f"{name}.jpg").write_bytes(edited)
+    with pytest.raises(readers.FormatError, match=f"{name}.jpg: {match}"):
+      readers.read_image(tmp_path / f"{name}.jpg")
+
+
+@pytest.mark.parametrize("text, match", ids=[
+    "Doffs", "doff", "no doffs", "ndisp 400 digits", "unknown", "width 0", "isint 2", "vmin 1_0",
+    "cam1 nan"], argvalues=[
+    (_CALIB.replace("doffs=", "Doffs="), r":2: unknown key 'Doffs' \(did you mean doffs\?\)"),
+    (_CALIB.replace("doffs=", "doff="), r":2: unknown key 'doff' \(did you mean doffs\?\)"),
+    (_CALIB.replace("doffs=0\n", ""), r": missing calibration entries \['doffs'\]"),
+    (_CALIB.replace("ndisp=64", "ndisp=" + "9" * 400), r": ndisp='9{40}'\.\.\.; expected an "
+     r"integer of at most 9 digits"),
+    (_CALIB + "focal=700\n", r":5: unknown key 'focal'; expected cam0, cam1, doffs, baseline"),
+    (_CALIB + "width=0\n", r": width='0'; expected an integer of at most 9 digits above 0"),
+    (_CALIB + "isint=2\n", r": isint='2'; expected 0 or 1"),
+    (_CALIB + "vmin=1_0\n", r": vmin='1_0'; expected a finite number"),
+    (_CALIB + "cam1=[700 0 nan; 0 700 200; 0 0 1]\n", r": cam1 entry='nan'"),
+])
+def test_read_calib_keys_and_numbers(tmp_path, text, match):
+  (tmp_path / "calib.txt").write_text(text)
+  with pytest.raises(readers.FormatError, match=re.escape(str(tmp_path / "calib.txt")) + match):
+    readers.read_calib(tmp_path / "calib.txt")
+
+
+def test_read_calib_takes_every_dataset_key(tmp_path):
+  (tmp_path / "calib.txt").write_text(
+      "cam0=[1758.23 0 953.34; 0 1758.23 552.29; 0 0 1]\n"
+      "cam1=[1758.23 0 953.34; 0 1758.23 552.29; 0 0 1]\ndoffs=0\nbaseline=111.53\n"
+      "width=1920\nheight=1080\nndisp=290\nisint=0\nvmin=75\nvmax=262\ndyavg=0\ndymax=0\n")
+  calib = readers.read_calib(tmp_path / "calib.txt")
+  assert (calib["focal_length"], calib["baseline"], calib["doffs"], calib["ndisp"]) == (
+      1758.23, 111.53, 0.0, 290)
+  assert calib["vmax"] == "262"
+
+
+@pytest.mark.parametrize("shape", ["(0, 1180591620717411303424)", "(True, 24)"])
+def test_npy_shape_entries_are_checked(tmp_path, shape):
+  (tmp_path / "d.npy").write_bytes(
+      _npy(f"{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}", bytes(96)))
+  with pytest.raises(readers.FormatError, match=r"d.npy: the .npy header's shape .*; expected "
+                     r"integers of at most MAX_PIXELS"):
+    readers.read_disparity(tmp_path / "d.npy")
+
+
+def test_read_errors_name_the_file(tmp_path, monkeypatch):
+  (tmp_path / "d.pfm").write_bytes(_pfm_bytes(DATA))
+  (tmp_path / "calib.txt").write_text(_CALIB)
+  cv2.imwrite(str(tmp_path / "i.png"), np.zeros((2, 2), np.uint8))
+
+  def failing_open(*args, **kwargs):
+    raise OSError(errno.EIO, "Input/output error")
+  with monkeypatch.context() as patch:
+    patch.setattr(readers, "open", failing_open, raising=False)
+    for name, read in (("d.pfm", readers.read_pfm), ("calib.txt", readers.read_calib)):
+      with pytest.raises(readers.FormatError, match=f"{name}: cannot be read .Input/output error"):
+        read(tmp_path / name)
+
+  def out_of_memory(*args):
+    raise MemoryError()
+  monkeypatch.setattr(readers.cv2, "imdecode", out_of_memory)
+  with pytest.raises(readers.FormatError, match=r"i.png: cannot be read \(MemoryError"):
+    readers.read_image(tmp_path / "i.png")
+
+
+def test_readers_take_str_bytes_and_pathlike_paths(tmp_path):
+  (tmp_path / "d.pfm").write_bytes(_pfm_bytes(DATA))
+  (tmp_path / "k.png").write_bytes(_kitti_png())
+  np.save(tmp_path / "d.npy", DATA)
+  (tmp_path / "calib.txt").write_text(_CALIB)
+  cv2.imwrite(str(tmp_path / "m.png"), np.array([[0, 255]], np.uint8))
+  for path in (str, os.fsencode, pathlib.Path):
+    np.testing.assert_array_equal(readers.read_pfm(path(str(tmp_path / "d.pfm"))), DATA)
+    disparity, valid = readers.read_disparity(path(str(tmp_path / "k.png")))
+    np.testing.assert_array_equal(disparity, KITTI / 256)
+    np.testing.assert_array_equal(valid, KITTI > 0)
+    disparity, valid = readers.read_disparity(path(str(tmp_path / "d.npy")))
+    np.testing.assert_array_equal(disparity, np.where(np.isfinite(DATA), DATA, 0))
+    assert readers.read_calib(path(str(tmp_path / "calib.txt")))["ndisp"] == 64
+    np.testing.assert_array_equal(readers.read_mask(path(str(tmp_path / "m.png"))), [[0, 255]])
+    np.testing.assert_array_equal(readers.read_image(path(str(tmp_path / "m.png")))[0],
+                                  [[0, 0, 0], [255, 255, 255]])
+  with pytest.raises(readers.FormatError, match=r"d\.exr: unknown disparity format '\.exr'"):
+    readers.read_disparity(os.fsencode(str(tmp_path / "d.exr")))

@@ -1,6 +1,6 @@
 """Seeded mutation fuzzing of srh_jax.data.readers (the corpus: tests/fuzz_readers.py).
 
-Every mutated file must read to its original's result or raise io.FormatError naming the file.
+Every mutated file must read to its original's result or raise readers.FormatError naming the file.
 """
 
 import cv2
@@ -43,19 +43,20 @@ def test_originals_read_to_their_contents(tmp_path, files):
   np.testing.assert_array_equal(valid, raw > 0)
   np.testing.assert_array_equal(readers.read_mask(_write(tmp_path, files["mask.png"])),
                                 cv2_decode("mask.png"))
-  for name in ("colour.png", "colour.jpg"):
+  for name in ("colour.png", "colour.jpg", "progressive.jpg"):
     np.testing.assert_array_equal(readers.read_image(_write(tmp_path, files[name])),
                                   cv2_decode(name)[..., ::-1])
 
 
 def test_mutated_files_read_the_same_or_raise_a_named_error():
   cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-  cases = fuzz_readers.corpus(400, seed=18)
+  cases = fuzz_readers.corpus(600, seed=18)
   counts, failures = fuzz_readers.run(cases)
   assert not failures, failures[:20]
   assert counts["named_error"] > 100 and counts["same"] > 50, counts  # both kinds exercised
   mutations = {c.mutation.split()[0] for c in cases}
-  assert {"truncated", "bit", "CRLF", "scale", "IHDR"} <= mutations, mutations
+  assert {"truncated", "bit", "CRLF", "lone-CR", "CR", "scale", "IHDR", "length", "tEXt", "acTL",
+          "ABCD", "SOF", "scan", "key", "shape"} <= mutations, mutations
 
 
 def test_outcome_classifies(tmp_path):

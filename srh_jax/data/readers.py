@@ -8,17 +8,22 @@ Formats:
   * 8-bit PNG/JPEG images, grey or colour (other formats OpenCV reads are handed to it).
   * .npy disparities of real numbers; Middlebury / ETH3D calib.txt.
 
-Every reader raises `FileNotFoundError` for a missing file and `FormatError` (a `ValueError`)
-naming the file and saying what was expected for anything wrong with it. The checks run before
-anything is decoded or allocated (`headers` holds them, one function per format), so a truncated,
-padded, forged or wrong-format file is an error, never a silently different array.
+Every reader takes a str, bytes or os.PathLike path and raises `FileNotFoundError` for a
+missing file and `FormatError` (a `ValueError`) naming the file and saying what was expected for
+anything else: a read that fails, and whatever a hostile file makes numpy or OpenCV raise, are
+wrapped in one too. The checks run before anything is decoded or allocated (`headers` holds them,
+one function per format), so a truncated, padded, forged or wrong-format file is an error, never
+a silently different array.
 
 Example:
-  disparity, valid = io.read_disparity("FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm")
+  disparity, valid = readers.read_disparity("FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm")
 """
 
+import difflib
+import functools
 import math
 import os
+import re
 
 import cv2
 import numpy as np
@@ -29,13 +34,33 @@ FormatError = headers.FormatError
 MAX_PIXELS = headers.MAX_PIXELS
 
 
+def _reader(read):
+  """Makes `read(path)` take any path and name the file in whatever a hostile file raises."""
+  @functools.wraps(read)
+  def wrapped(path):
+    path = os.fsdecode(path)
+    try:
+      return read(path)
+    except (FormatError, FileNotFoundError):
+      raise
+    except (ValueError, TypeError, OverflowError, MemoryError, OSError, cv2.error) as e:
+      raise FormatError(f"{path}: cannot be read ({type(e).__name__}: {e})") from e
+  return wrapped
+
+
 def _read_bytes(path):
   if not os.path.isfile(path):
     raise FileNotFoundError(f"No such file: {path}")
-  with open(path, "rb") as f:
-    return f.read()
+  try:
+    with open(path, "rb") as f:
+      return f.read()
+  except FileNotFoundError:
+    raise
+  except OSError as e:
+    raise FormatError(f"{path}: cannot be read ({e.strerror or e})") from e
 
 
+@_reader
 def read_pfm(path):
   """Reads a PFM image.
 
@@ -46,7 +71,6 @@ def read_pfm(path):
     float32 array (H, W) for a 1-channel file or (H, W, 3) in RGB order for a 3-channel one,
     top row first, values (inf included) as stored.
   """
-  path = os.fspath(path)
   data = _read_bytes(path)
   channels, height, width, little_endian, offset = headers.pfm(path, data)
   image = np.frombuffer(data, "<f4" if little_endian else ">f4", offset=offset)
@@ -63,7 +87,7 @@ def write_pfm(path, array, *, little_endian=True):
       one; converted to float32; inf and nan are kept.
     little_endian: byte order of the data (OpenCV and most writers use little-endian).
   """
-  path = os.fspath(path)
+  path = os.fsdecode(path)
   array = np.asarray(array, np.float32)
   if array.ndim == 3 and array.shape[-1] == 1:
     array = array[..., 0]
@@ -106,6 +130,7 @@ def _decode_image(path):
   return image, png
 
 
+@_reader
 def read_kitti_disparity(path):
   """Reads a KITTI disparity PNG.
 
@@ -115,7 +140,6 @@ def read_kitti_disparity(path):
   Returns:
     (disparity float32 (H, W) with 0 where invalid, valid bool (H, W)).
   """
-  path = os.fspath(path)
   raw, png = _decode_image(path)
   # From the header, not the decoded array: OpenCV can turn colour into grey on the way.
   if png is None or png[2:] != (16, 0):
@@ -138,7 +162,7 @@ def write_kitti_disparity(path, disparity, valid=None):
   Raises:
     ValueError: a valid disparity is negative or too large for the 16-bit encoding.
   """
-  path = os.fspath(path)
+  path = os.fsdecode(path)
   disparity = np.asarray(disparity, np.float64)
   if disparity.ndim != 2:
     raise ValueError(
@@ -160,6 +184,7 @@ def write_kitti_disparity(path, disparity, valid=None):
     raise OSError(f"write_kitti_disparity: could not write {path}")
 
 
+@_reader
 def read_disparity(path):
   """Reads a disparity map in any of the supported formats, chosen by extension.
 
@@ -170,7 +195,6 @@ def read_disparity(path):
   Returns:
     (disparity float32 (H, W) with 0 where invalid, valid bool (H, W)).
   """
-  path = os.fspath(path)
   ext = os.path.splitext(path)[1].lower()
   if ext == ".pfm":
     disparity = read_pfm(path)
@@ -182,17 +206,17 @@ def read_disparity(path):
   elif ext == ".npy":
     data = _read_bytes(path)
     shape, fortran_order, dtype, offset = headers.npy(path, data)
+    if len(shape) != 2 or 0 in shape:
+      raise FormatError(f"{path}: expected an (H, W) disparity array, got shape {shape}")
     disparity = np.frombuffer(data, dtype, offset=offset).reshape(
-        shape, order="F" if fortran_order else "C")
-    if disparity.ndim != 2:
-      raise FormatError(f"{path}: expected an (H, W) disparity array, got shape {disparity.shape}")
-    disparity = disparity.astype(np.float32)
+        shape, order="F" if fortran_order else "C").astype(np.float32)
   else:
     raise FormatError(f"{path}: unknown disparity format {ext!r}; expected .pfm, .png or .npy")
   valid = np.isfinite(disparity)
   return np.where(valid, disparity, 0).astype(np.float32), valid
 
 
+@_reader
 def read_image(path):
   """Reads an 8-bit PNG or JPEG image as RGB.
 
@@ -202,7 +226,6 @@ def read_image(path):
   Returns:
     uint8 array (H, W, 3) in RGB order (grey images are repeated over the channels).
   """
-  path = os.fspath(path)
   image, _ = _decode_image(path)
   if image.dtype != np.uint8:
     raise FormatError(f"{path}: expected an 8-bit image, got {image.dtype}")
@@ -216,6 +239,7 @@ def read_image(path):
   raise FormatError(f"{path}: unexpected channel count {image.shape[-1]}; expected 1, 3 or 4")
 
 
+@_reader
 def read_mask(path):
   """Reads an 8-bit single-channel mask PNG (e.g. Middlebury's mask0nocc.png).
 
@@ -225,7 +249,6 @@ def read_mask(path):
   Returns:
     uint8 array (H, W) of the stored values.
   """
-  path = os.fspath(path)
   mask, _ = _decode_image(path)
   if mask.dtype != np.uint8 or mask.ndim != 2:
     raise FormatError(f"{path}: expected a 1-channel 8-bit mask, this file decodes to "
@@ -233,31 +256,55 @@ def read_mask(path):
   return mask
 
 
-def _calib_number(path, key, text, kind=float, minimum=None):
-  """`text` as a finite number of `kind`, above `minimum` when given, or a FormatError."""
-  try:
-    value = kind(text)
-  except ValueError:
-    value = None
+# calib.txt's keys (Middlebury 2014 and MiddEval3, ETH3D): what each value must be, as
+# (integer, the value it must exceed or None). cam0, baseline and doffs are what depth needs.
+_CALIB_REQUIRED = ("cam0", "baseline", "doffs")
+_CALIB_KEYS = {"cam0": None, "cam1": None, "doffs": (False, None), "baseline": (False, 0),
+               "width": (True, 0), "height": (True, 0), "ndisp": (True, -1), "isint": (True, -1),
+               "vmin": (False, None), "vmax": (False, None), "dyavg": (False, None),
+               "dymax": (False, None)}
+_INTEGER = re.compile(r"\d{1,9}", re.ASCII)
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", re.ASCII)
+
+
+def _calib_number(path, key, text, integer=False, minimum=None):
+  """`text` as a finite number (an integer of at most 9 digits), above `minimum` when given."""
+  value = None
+  if (_INTEGER if integer else _NUMBER).fullmatch(text):
+    value = int(text) if integer else float(text)
   if value is None or not math.isfinite(value) or (minimum is not None and value <= minimum):
-    expected = "a finite number" if minimum is None else f"a finite number above {minimum}"
-    raise FormatError(f"{path}: {key}={text!r}; expected {expected}")
+    expected = "an integer of at most 9 digits" if integer else "a finite number"
+    expected += "" if minimum is None else f" above {minimum}"
+    shown = repr(text) if len(text) <= 40 else repr(text[:40]) + "..."
+    raise FormatError(f"{path}: {key}={shown}; expected {expected}")
   return value
 
 
+def _calib_matrix(path, key, text):
+  """The nine entries of `[f 0 cx; 0 f cy; 0 0 1]`, the focal length finite and above 0."""
+  entries = text[1:-1].replace(";", " ").split()
+  if len(entries) != 9 or not (text.startswith("[") and text.endswith("]")):
+    raise FormatError(f"{path}: {key}={text[:60]!r}; expected a 3x3 matrix "
+                      f"[f 0 cx; 0 f cy; 0 0 1]")
+  return ([_calib_number(path, f"{key} focal length", entries[0], minimum=0)] +
+          [_calib_number(path, f"{key} entry", value) for value in entries[1:]])
+
+
+@_reader
 def read_calib(path):
   """Reads a Middlebury / ETH3D calib.txt.
 
   Args:
     path: file path of `key=value` lines, e.g. `cam0=[f 0 cx; 0 f cy; 0 0 1]`, `doffs=0`,
-      `baseline=193.001` (mm), `ndisp=280`.
+      `baseline=193.001` (mm), `ndisp=280`. cam0, baseline and doffs are required; the other
+      keys the datasets write (cam1, width, height, ndisp, isint, vmin, vmax, dyavg, dymax) are
+      checked when present; any other key, or one twice, is an error.
 
   Returns:
     dict with "focal_length" (px, from cam0; > 0), "baseline" (mm; > 0), "doffs" (px) as
     floats, "ndisp" as int (>= 0; 0 when absent), and every raw entry under its own key as a
     string.
   """
-  path = os.fspath(path)
   try:
     text = _read_bytes(path).decode("utf-8")
   except UnicodeDecodeError as e:
@@ -269,24 +316,27 @@ def read_calib(path):
     if not line:
       continue
     if "=" not in line:
-      raise FormatError(f"{path}:{line_number}: expected key=value, got {line!r}")
+      raise FormatError(f"{path}:{line_number}: expected key=value, got {line[:60]!r}")
     key, value = (part.strip() for part in line.split("=", 1))
+    if key not in _CALIB_KEYS:
+      near = difflib.get_close_matches(key.lower(), _CALIB_KEYS, n=1)
+      raise FormatError(f"{path}:{line_number}: unknown key {key[:40]!r}"
+                        f"{f' (did you mean {near[0]}?)' if near else ''}; expected "
+                        f"{', '.join(_CALIB_KEYS)}")
     if key in raw:
       raise FormatError(f"{path}:{line_number}: {key} appears twice; expected one value per key")
     raw[key] = value
-  missing = [k for k in ("cam0", "baseline") if k not in raw]
+  missing = [k for k in _CALIB_REQUIRED if k not in raw]
   if missing:
     raise FormatError(f"{path}: missing calibration entries {missing}")
-  cam0 = raw["cam0"].strip("[]").replace(";", " ").split()
-  if len(cam0) != 9 or not raw["cam0"].startswith("["):
-    raise FormatError(f"{path}: cam0={raw['cam0']!r}; expected a 3x3 matrix "
-                      f"[f 0 cx; 0 f cy; 0 0 1]")
-  for value in cam0[1:]:
-    _calib_number(path, "cam0 entry", value)
-  calib = {
-      "focal_length": _calib_number(path, "cam0 focal length", cam0[0], minimum=0),
-      "baseline": _calib_number(path, "baseline", raw["baseline"], minimum=0),
-      "doffs": _calib_number(path, "doffs", raw.get("doffs", "0")),
-      "ndisp": _calib_number(path, "ndisp", raw.get("ndisp", "0"), int, minimum=-1),
-  }
+  numbers = {}
+  for key, value in raw.items():
+    if _CALIB_KEYS[key] is None:
+      numbers[key] = _calib_matrix(path, key, value)
+    else:
+      numbers[key] = _calib_number(path, key, value, *_CALIB_KEYS[key])
+  if numbers.get("isint", 0) > 1:
+    raise FormatError(f"{path}: isint={raw['isint']!r}; expected 0 or 1")
+  calib = {"focal_length": numbers["cam0"][0], "baseline": numbers["baseline"],
+           "doffs": numbers["doffs"], "ndisp": numbers.get("ndisp", 0)}
   return {**raw, **calib}

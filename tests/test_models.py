@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from srh_jax.models import aggregation
+from srh_jax.models import convgru
 from srh_jax.models import cost
 from srh_jax.models import features
+from srh_jax.models import layers
 from srh_jax.models import regression
 from srh_jax.models import srhnet
 
@@ -36,9 +38,9 @@ class _Sweep(nn.Module):
     self.aggregator = {"srh": aggregation.SRHStep,
                        "stacked_gru": aggregation.StackedGRUStep}[self.step]()
 
-  def __call__(self, f_left, f_right, num_steps, train):
+  def __call__(self, f_left, f_right, num_steps, train, fold=None):
     return aggregation.recurrent_sweep(self, f_left, f_right, num_steps, remat=self.remat,
-                                       train=train)
+                                       train=train, fold=fold)
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +80,99 @@ def test_scan_equals_unrolled_python_loop(step, sweep_inputs):
   for a, b in zip(scanned, unrolled):
     assert a.shape == (1, num_steps, 8, 12)
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
+def _release_step(p, state, cost_map):
+  """The release's `gru_f` forward at one disparity, layer by layer from the parameters
+  (independent of `SRHStep`'s stages): (new state, (head 1's, head 2's cost map))."""
+  gru = lambda name, n, x, h: convgru.ConvGRU(n).apply({"params": p[name]}, x, h)
+  down = lambda name, n, x: layers.BasicConv(n, 2).apply({"params": p[name]}, x)
+  conv2x = lambda name, n, deconv, x, skip: layers.Conv2x(n, deconv).apply(
+      {"params": p[name]}, x, skip)
+  head = lambda name, x: aggregation.Head().apply({"params": p[name]}, x)
+  h1a, h2a, h3a, h1b, h4a, h2b = state
+  h1a = gru("gru1a", 32, cost_map, h1a)
+  h2a = gru("gru2a", 32, h1a, h2a)
+  h3a = gru("gru3a", 48, down("conv1a", 48, h2a), h3a)
+  h4a = gru("gru4a", 64, down("conv2a", 64, h3a), h4a)
+  rem0 = conv2x("deconv2", 48, True, h4a, h3a)
+  rem1 = conv2x("deconv1", 32, True, rem0, h2a)
+  h1b = gru("gru1b", 48, conv2x("conv1b", 48, False, rem1, rem0), h1b)
+  h2b = gru("gru2b", 64, conv2x("conv2b", 64, False, h1b, h4a), h2b)
+  g = conv2x("deconv3b", 32, True, conv2x("deconv4b", 48, True, h2b, h1b), rem1)
+  return (h1a, h2a, h3a, h1b, h4a, h2b), (head("head1", rem1), head("head2", g))
+
+
+WAVEFRONT_STEPS = 5
+
+
+@pytest.fixture(scope="module")
+def wavefront_case():
+  """32x32 features, 5 disparities: parameters, features, loss weights and the reference:
+  the release's step in an unrolled Python loop, both heads' stacks and the gradient of their
+  weighted sum w.r.t. the parameters and both feature maps. The loop reads the cost maps as
+  the sweep does, convolved by parts (`aggregation.cost_inputs`; plain cost maps are the
+  by-parts test's), so that only the order of the stages differs."""
+  rng = np.random.default_rng(4)
+  fl, fr = (jnp.asarray(rng.normal(size=(1, 32, 32, 32)), jnp.float32) for _ in range(2))
+  n = WAVEFRONT_STEPS
+  params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(1), fl, fr, n,
+                                                         True)["params"]
+  weights = jnp.asarray(rng.normal(size=(2, 1, n, 32, 32)), jnp.float32)
+
+  def reference(p, fl, fr):
+    inputs, at = aggregation.cost_inputs(aggregation.SRHStep(), p["aggregator"], fl,
+                                         cost.pad_right_features(fr, n))
+    state = aggregation.SRHStep.initial_state(fl)
+    outs = []
+    for i in range(n):
+      state, out = _release_step(p["aggregator"], state, at(inputs, i))
+      outs.append(out)
+    stacks = tuple(jnp.stack([o[k] for o in outs], axis=1) for k in range(2))
+    return sum(jnp.sum(s * w) for s, w in zip(stacks, weights)), stacks
+
+  (value, stacks), grads = jax.jit(jax.value_and_grad(reference, argnums=(0, 1, 2),
+                                                      has_aux=True))(params, fl, fr)
+  return params, fl, fr, weights, value, stacks, grads
+
+
+@pytest.mark.parametrize("remat", aggregation.REMAT_MODES)
+def test_wavefront_sweep_is_the_release_step_in_a_loop(remat, wavefront_case):
+  # The sweep runs hourglass 2 of disparity i beside hourglass 1 of i + 1: both heads'
+  # stacks, in disparity order, and the gradients must be those of the plain recurrence.
+  params, fl, fr, weights, want_value, want_stacks, want_grads = wavefront_case
+  sweep = _Sweep(remat=remat)
+
+  def loss(p, fl, fr):
+    stacks = sweep.apply({"params": p}, fl, fr, WAVEFRONT_STEPS, True)
+    return sum(jnp.sum(s * w) for s, w in zip(stacks, weights)), stacks
+
+  (value, stacks), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2),
+                                                      has_aux=True))(params, fl, fr)
+  assert len(stacks) == 2
+  for got, want in zip(stacks, want_stacks):
+    assert got.shape == (1, WAVEFRONT_STEPS, 32, 32)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(float(value), float(want_value), rtol=1e-5)
+  assert jax.tree.structure(grads) == jax.tree.structure(want_grads)
+  # Float32 rounding differs between the orderings; scale the bound to the gradient.
+  for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
+    want = np.asarray(want)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4,
+                               atol=1e-5 * np.abs(want).max())
+
+
+def test_wavefront_evaluation_folds_head_2_in_disparity_order(wavefront_case):
+  # Evaluation folds each head-2 cost map into the soft-argmin as the sweep makes it (the
+  # last one after the scan): the disparity of the reference's head-2 stack.
+  params, fl, fr, _, _, want_stacks, _ = wavefront_case
+  max_disp, size = 4 * (WAVEFRONT_STEPS - 1), 4 * 32
+  fold = regression.StreamingFold(WAVEFRONT_STEPS, max_disp, size, size)
+  got = jax.jit(lambda p, fl, fr: _Sweep().apply({"params": p}, fl, fr, WAVEFRONT_STEPS,
+                                                 False, fold))(params, fl, fr)
+  want = regression.volume(want_stacks[1], max_disp, size, size)
+  assert got.shape == (1, size, size)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-4)
 
 
 def test_remat_modes_give_same_outputs_and_gradients(sweep_inputs):

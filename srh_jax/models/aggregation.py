@@ -2,9 +2,11 @@
 
 The recurrent aggregators ("srh", "stacked_gru") are steps over disparity: each takes
 its hidden states and one cost map C(i) and returns new states plus 1-channel cost
-maps. `recurrent_sweep` runs them as one `scan` over i = 0 .. D/4 whose carry holds the
-states, with per-step or nested (chunked) rematerialisation for training. The 3D-CNN
-baseline ("cnn3d", PSMNet's stacked hourglass) filters the materialised volume instead.
+maps. `recurrent_sweep` runs them as one `scan` over disparity whose carry holds the
+states, with per-step or nested (chunked) rematerialisation for training; the SRH step
+runs as a wavefront, its second hourglass at disparity i beside its first at i + 1. The
+3D-CNN baseline ("cnn3d", PSMNet's stacked hourglass) filters the materialised volume
+instead.
 """
 
 import math
@@ -39,6 +41,12 @@ class SRHStep(nn.Module):
 
   State: (h1a, h2a) (B, h, w, 32); (h3a, h1b) (B, h/2, w/2, 48); (h4a, h2b) (B, h/4, w/4, 64).
   The cost map is a (B, h, w, 64) array or its `convgru.InputConv` (see `cost_inputs`).
+
+  The step is two stages. `hourglass1` (the pre-processing GRUs and hourglass 1) updates
+  h1a, h2a, h3a and h4a from the cost map; `hourglass2` updates h1b and h2b from their old
+  values and hourglass 1's outputs of the same disparity, the link (rem1, rem0, h4a). So
+  hourglass 1 at disparity i + 1 and hourglass 2 at i are independent: `recurrent_sweep`
+  runs them side by side. `__call__` is the whole step, one stage after the other.
   """
   FIRST_GRU = "gru1a"  # the ConvGRU that reads the cost map
   dtype: Any = jnp.float32
@@ -49,34 +57,56 @@ class SRHStep(nn.Module):
     z = lambda s, c: jnp.zeros((b, h // s, w // s, c), f_left.dtype)
     return (z(1, 32), z(1, 32), z(2, 48), z(2, 48), z(4, 64), z(4, 64))
 
-  @nn.compact
+  def setup(self):
+    # The release's layers under its names (the checkpoints' parameter tree), in its order.
+    d = self.dtype
+    self.gru1a = convgru.ConvGRU(32, d)  # the two pre-processing GRUs
+    self.gru2a = convgru.ConvGRU(32, d)
+    self.conv1a = layers.BasicConv(48, 2, dtype=d)  # hourglass 1
+    self.gru3a = convgru.ConvGRU(48, d)
+    self.conv2a = layers.BasicConv(64, 2, dtype=d)
+    self.gru4a = convgru.ConvGRU(64, d)
+    self.deconv2 = layers.Conv2x(48, True, d)
+    self.deconv1 = layers.Conv2x(32, True, d)
+    self.conv1b = layers.Conv2x(48, False, d)  # hourglass 2
+    self.gru1b = convgru.ConvGRU(48, d)
+    self.conv2b = layers.Conv2x(64, False, d)
+    self.gru2b = convgru.ConvGRU(64, d)
+    self.deconv4b = layers.Conv2x(48, True, d)
+    self.deconv3b = layers.Conv2x(32, True, d)
+    self.head1 = Head(d)  # on rem1
+    self.head2 = Head(d)  # on hourglass 2's output
+
+  def hourglass1(self, state, cost_map, train):
+    """The first stage: returns (state with new h1a, h2a, h3a, h4a; the link (rem1, rem0,
+    h4a); outs), outs (head 1's (B, h, w) cost map,) in training, () otherwise."""
+    h1a, h2a, h3a, h1b, h4a, h2b = state
+    h1a = self.gru1a(cost_map, h1a)
+    h2a = self.gru2a(h1a, h2a)
+    h3a = self.gru3a(self.conv1a(h2a), h3a)
+    h4a = self.gru4a(self.conv2a(h3a), h4a)
+    rem0 = self.deconv2(h4a, h3a)
+    rem1 = self.deconv1(rem0, h2a)
+    # The first head only feeds the training loss; initialisation must create it anyway.
+    outs = (self.head1(rem1),) if train or self.is_initializing() else ()
+    return (h1a, h2a, h3a, h1b, h4a, h2b), (rem1, rem0, h4a), outs
+
+  def hourglass2(self, state, link, train):
+    """The second stage: returns (state with new h1b, h2b; (head 2's (B, h, w) cost map,))."""
+    del train
+    h1a, h2a, h3a, h1b, h4a, h2b = state
+    rem1, rem0, h4a_now = link
+    h1b = self.gru1b(self.conv1b(rem1, rem0), h1b)
+    h2b = self.gru2b(self.conv2b(h1b, h4a_now), h2b)
+    f = self.deconv4b(h2b, h1b)
+    g = self.deconv3b(f, rem1)
+    return (h1a, h2a, h3a, h1b, h4a, h2b), (self.head2(g),)
+
   def __call__(self, state, cost_map, train):
     """Returns (new state, (out1, out2)) in training, (new state, (out2,)) otherwise."""
-    d = self.dtype
-    h1a, h2a, h3a, h1b, h4a, h2b = state
-    # The two pre-processing GRUs.
-    h1a = convgru.ConvGRU(32, d, name="gru1a")(cost_map, h1a)
-    h2a = convgru.ConvGRU(32, d, name="gru2a")(h1a, h2a)
-    # Hourglass 1.
-    h3a = convgru.ConvGRU(48, d, name="gru3a")(
-        layers.BasicConv(48, 2, dtype=d, name="conv1a")(h2a), h3a)
-    h4a = convgru.ConvGRU(64, d, name="gru4a")(
-        layers.BasicConv(64, 2, dtype=d, name="conv2a")(h3a), h4a)
-    rem0 = layers.Conv2x(48, True, d, name="deconv2")(h4a, h3a)
-    rem1 = layers.Conv2x(32, True, d, name="deconv1")(rem0, h2a)
-    # Hourglass 2.
-    h1b = convgru.ConvGRU(48, d, name="gru1b")(
-        layers.Conv2x(48, False, d, name="conv1b")(rem1, rem0), h1b)
-    h2b = convgru.ConvGRU(64, d, name="gru2b")(
-        layers.Conv2x(64, False, d, name="conv2b")(h1b, h4a), h2b)
-    f = layers.Conv2x(48, True, d, name="deconv4b")(h2b, h1b)
-    g = layers.Conv2x(32, True, d, name="deconv3b")(f, rem1)
-    out2 = Head(d, name="head2")(g)
-    outs = (out2,)
-    # The first head only feeds the training loss; initialisation must create it anyway.
-    if train or self.is_initializing():
-      outs = (Head(d, name="head1")(rem1), out2)
-    return (h1a, h2a, h3a, h1b, h4a, h2b), outs
+    state, link, outs1 = self.hourglass1(state, cost_map, train)
+    state, outs2 = self.hourglass2(state, link, train)
+    return state, outs1 + outs2
 
 
 class StackedGRUStep(nn.Module):
@@ -126,16 +156,23 @@ def cost_inputs(step, params, f_left, f_right_padded):
 def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train, fold=None):
   """Runs `model.aggregator` (a step module) over disparities 0 .. num_steps - 1.
 
+  `StackedGRUStep` runs as a plain scan of its step. `SRHStep` runs as a wavefront: its
+  first stage at disparity 0 before the scan, then a scan over i = 0 .. num_steps - 2 whose
+  body holds two independent halves, the second stage at disparity i and the first at i + 1
+  (so XLA can run them at once), then the second stage at num_steps - 1. The same function
+  as the plain scan of the whole step; the carry also holds the link of `SRHStep.hourglass2`.
+
   Args:
     model: the bound parent module holding the step module as `aggregator`.
     f_left, f_right: (B, h, w, 32) features.
     num_steps: D/4 + 1.
-    remat: "none", "step" (rematerialise each step in the backward pass) or "nested"
-      (scan over chunks of about sqrt(num_steps) steps, each chunk rematerialised, so
-      only chunk-boundary states and one chunk's step states are stored).
+    remat: "none", "step" (rematerialise each scan step, and the wavefront's first and last
+      stage, in the backward pass) or "nested" (scan over chunks of about sqrt(num_steps)
+      steps, each chunk rematerialised, so only chunk-boundary states and one chunk's step
+      states are stored).
     train: whether the training outputs are wanted.
     fold: for evaluation, a `regression.StreamingFold`: the last head's cost map of each
-      step is folded into it as it is produced (nothing is stacked; remat is moot).
+      disparity is folded into it as it is produced (nothing is stacked; remat is moot).
 
   Returns:
     Tuple of (B, num_steps, h, w) cost stacks, one per output head; with `fold`,
@@ -152,35 +189,69 @@ def recurrent_sweep(model, f_left, f_right, num_steps, *, remat, train, fold=Non
   step_remat = (lambda fn: fn) if remat == "none" else (
       lambda fn: nn.remat(fn, prevent_cse=False))
 
-  def step(mdl, carry, i, inputs):
-    return mdl.aggregator(carry, at(inputs, i), train)
+  def sweep(body, carry, length):
+    """Scans body(mdl, carry, i, inputs) -> (carry, outs) over i = 0 .. length - 1: returns
+    (carry, outs stacked on a leading axis), or with `fold` (carry, folded), outs[-1] of
+    each i folded in as disparity i."""
+    if fold is not None:
+      def fold_body(mdl, carry, i, inputs):
+        carry, folded = carry
+        carry, outs = body(mdl, carry, i, inputs)
+        return (carry, fold.update(folded, outs[-1].astype(jnp.float32), i)), None
 
-  if fold is not None:
-    def fold_step(mdl, carry, i, inputs):
-      state, folded = carry
-      state, outs = step(mdl, state, i, inputs)
-      return (state, fold.update(folded, outs[-1].astype(jnp.float32), i)), None
+      (carry, folded), _ = scan(fold_body)(model, (carry, fold.init(f_left.shape[0])),
+                                           jnp.arange(length), inputs)
+      return carry, folded
+    if remat == "nested":
+      chunk = max(1, round(math.sqrt(length)))
+      num_chunks = -(-length // chunk)
 
-    (_, folded), _ = scan(fold_step)(model, (state, fold.init(f_left.shape[0])),
-                                     jnp.arange(num_steps), inputs)
-    return fold.result(folded)
-  if remat == "nested":
-    chunk = max(1, round(math.sqrt(num_steps)))
-    num_chunks = -(-num_steps // chunk)
+      def masked_body(mdl, carry, i, inputs):
+        # Steps past the last one (padding of the final chunk) leave the carry alone.
+        new, outs = body(mdl, carry, i, inputs)
+        return jax.tree.map(lambda a, b: jnp.where(i < length, a, b), new, carry), outs
 
-    def masked_step(mdl, carry, i, inputs):
-      # Steps past the last disparity (padding of the final chunk) leave the state alone.
-      new, outs = step(mdl, carry, i, inputs)
-      return jax.tree.map(lambda a, b: jnp.where(i < num_steps, a, b), new, carry), outs
+      def chunk_fn(mdl, carry, idx, inputs):
+        return scan(step_remat(masked_body))(mdl, carry, idx, inputs)
 
-    def chunk_fn(mdl, carry, idx, inputs):
-      return scan(step_remat(masked_step))(mdl, carry, idx, inputs)
+      idx = jnp.arange(num_chunks * chunk).reshape(num_chunks, chunk)
+      carry, outs = scan(nn.remat(chunk_fn, prevent_cse=False))(model, carry, idx, inputs)
+      return carry, jax.tree.map(lambda o: o.reshape((-1,) + o.shape[2:])[:length], outs)
+    return scan(step_remat(body))(model, carry, jnp.arange(length), inputs)
 
-    idx = jnp.arange(num_chunks * chunk).reshape(num_chunks, chunk)
-    _, outs = scan(nn.remat(chunk_fn, prevent_cse=False))(model, state, idx, inputs)
-    outs = jax.tree.map(lambda o: o.reshape((-1,) + o.shape[2:])[:num_steps], outs)
+  if not isinstance(model.aggregator, SRHStep):
+    def step(mdl, carry, i, inputs):
+      return mdl.aggregator(carry, at(inputs, i), train)
+
+    _, outs = sweep(step, state, num_steps)  # with `fold`, the folded soft-argmin
+    if fold is not None:
+      return fold.result(outs)
   else:
-    _, outs = scan(step_remat(step))(model, state, jnp.arange(num_steps), inputs)
+    # The first and last stages run outside the scan, rematerialised as its steps are.
+    edge_remat = (lambda fn: fn) if remat == "none" else nn.remat
+
+    def first(mdl, state, inputs):
+      return mdl.aggregator.hourglass1(state, at(inputs, 0), train)
+
+    def wavefront(mdl, carry, i, inputs):
+      state, link = carry
+      state, outs2 = mdl.aggregator.hourglass2(state, link, train)  # disparity i
+      state, link, outs1 = mdl.aggregator.hourglass1(state, at(inputs, i + 1), train)
+      return (state, link), outs1 + outs2
+
+    def last(mdl, carry):
+      return mdl.aggregator.hourglass2(*carry, train)[1]
+
+    state, link, first_outs = edge_remat(first)(model, state, inputs)
+    carry, outs = sweep(wavefront, (state, link), num_steps - 1)
+    last_outs = edge_remat(last)(model, carry)
+    if fold is not None:
+      return fold.result(fold.update(outs, last_outs[-1].astype(jnp.float32), num_steps - 1))
+    # The scan made head 1's maps of disparities 1 .. num_steps - 1 and head 2's of
+    # 0 .. num_steps - 2: put the first and last stages' in front and behind.
+    n1 = len(first_outs)
+    outs = tuple(jnp.concatenate([o[None], s]) for o, s in zip(first_outs, outs[:n1])) + \
+        tuple(jnp.concatenate([s, o[None]]) for s, o in zip(outs[n1:], last_outs))
   # Scan outputs are (num_steps, B, h, w); the regression wants disparity second.
   return tuple(jnp.swapaxes(o, 0, 1).astype(jnp.float32) for o in outs)
 

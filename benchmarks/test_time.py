@@ -7,8 +7,9 @@
 Radius 0 is the release's soft-argmin d = sum_k k p_k over the whole distribution p_k,
 k = 0 .. D (regression="volume"). Radius r > 0 is regression="window": the soft-argmin over
 |k - argmax_k p_k| <= r (`regression.window`, whose radius is `regression.WINDOW_RADIUS`; for
-this script's other radii it is replaced for the pass). Scale s is `predict(..., scale=s)`:
-the pair resized by s, the range D * s, the disparity resized back and divided by s; s1+s2
+this script's other radii that constant is replaced for the pass). Scale s is
+`predict(..., scale=s)`: the pair resized by s, the range D * s, the disparity resized back
+and divided by s; s1+s2
 is `scale=(s1, s2)`, each pixel from the factor whose distribution is narrowest. Every
 (scale, radius) pair is scored on the same pairs with the same weights (default: the shipped
 ones), pooled over the valid pixels with gt < D of the split's first --num_images pairs of
@@ -20,7 +21,6 @@ appends it to --out.
 import argparse
 import contextlib
 import datetime
-import functools
 import importlib
 import os
 import time
@@ -38,14 +38,15 @@ from srh_jax.models import regression
 
 @contextlib.contextmanager
 def window_radius(radius):
-  """`regression.window` with the given radius, for the passes inside the block."""
-  original = regression.window
-  regression.window = functools.partial(original, radius=radius)
+  """`regression.WINDOW_RADIUS` set to radius for the passes inside the block (the model reads
+  it when it is traced, so the compiled passes are dropped on the way in and out)."""
+  original = regression.WINDOW_RADIUS
+  regression.WINDOW_RADIUS = radius
   inference._jitted_apply.cache_clear()
   try:
     yield
   finally:
-    regression.window = original
+    regression.WINDOW_RADIUS = original
     inference._jitted_apply.cache_clear()
 
 

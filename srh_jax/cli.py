@@ -162,7 +162,7 @@ def _parse_args(argv):
                       help="'streaming' (default) keeps memory flat in max_disp; 'volume' is "
                       "the release's form, same result; 'window' averages only +-"
                       f"{regression.WINDOW_RADIUS} px around each pixel's most probable "
-                      "disparity (sharper at edges, memory grows with max_disp)")
+                      "disparity (sharper at edges; memory flat in max_disp too)")
   parser.add_argument("--scale", type=_scales, default=(1.0,),
                       help="resize the pair by this factor before the network and the disparity "
                       "back (default 1: the release's protocol; 1.5: finer matching at 2.25x the "

@@ -98,6 +98,22 @@ def test_predict_confidence_is_cropped_like_the_disparity():
     inference.predict(variables, left, right, max_disp=MAX_DISP, confidence="mass")
 
 
+def test_predict_window_keeps_the_whole_distribution_s_confidence():
+  # regression="window" changes the estimate, not the distribution the measures describe; the
+  # fold that carries both gives the window's disparity either way.
+  variables = formats.random_variables(0)
+  rng = np.random.default_rng(1)
+  left = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+  right = np.roll(left, -3, axis=1)
+  window = dict(OPTIONS, regression="window")
+  disparity, confidence = inference.predict(variables, left, right, max_disp=MAX_DISP,
+                                            confidence=True, **window)
+  _, whole = inference.predict(variables, left, right, max_disp=MAX_DISP, confidence=True,
+                               **OPTIONS)
+  np.testing.assert_allclose(confidence, whole, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(disparity, inference.predict(
+      variables, left, right, max_disp=MAX_DISP, **window), atol=1e-4)
+
 def _exact_matcher(variables, left, right, *, max_disp, **options):
   """A stand-in for the network: per pixel, the d in 0 .. max_disp whose right pixel x - d has
   exactly the left pixel's colour (random textures make it unique)."""

@@ -1,7 +1,5 @@
 """SRH-Net: the scanned sweep, rematerialisation modes, parameter counts, input checks."""
 
-import functools
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -203,11 +201,21 @@ def test_training_log_distributions_are_what_the_disparities_average(srh_model, 
     model.apply(variables, left, right, log_prob=True)
 
 
-def test_window_regression_is_the_volume_s_when_the_window_spans_the_range(srh_model,
-                                                                          monkeypatch):
-  model, variables, left, right, disp = srh_model
+def test_window_regression_streams_the_sweep_s_cost_maps(srh_model, monkeypatch):
+  _, variables, left, right, disp = srh_model
   windowed = srhnet.SRHNet(max_disp=16, regression="window")
-  monkeypatch.setattr(regression, "window", functools.partial(regression.window, radius=16))
+  # A regression that returns its input makes the volume path return its last cost stack
+  # (unjitted: a jit of an equal model's apply may reuse the fixture's trace). The sweep's
+  # fold must give what `regression.window` gives on that stack (tests/test_regression.py
+  # checks it against the window over the volume).
+  with monkeypatch.context() as patch:
+    patch.setattr(regression, "regress", lambda costs, *_: costs)
+    costs = srhnet.SRHNet(max_disp=16).apply(variables, left, right)
+  local = windowed.apply(variables, left, right)
+  np.testing.assert_allclose(local, regression.window(costs, 16, SIZE, SIZE), atol=1e-4)
+  assert np.abs(np.asarray(local) - np.asarray(disp)).max() > 0.1
+  # A window that spans the range is the release's soft-argmin.
+  monkeypatch.setattr(regression, "WINDOW_RADIUS", 16)
   np.testing.assert_allclose(windowed.apply(variables, left, right), disp, atol=1e-4)
   with pytest.raises(ValueError, match="regression='window' is for evaluation"):
     windowed.apply(variables, left, right, train=True, mutable=["batch_stats"])

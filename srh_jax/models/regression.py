@@ -4,10 +4,11 @@
 (B, D + 1, H, W) (align_corners=False semantics), p = softmax(-cost), d = sum_k k p_k.
 
 "window" (evaluation only): the soft-argmin restricted to |k - k*| <= WINDOW_RADIUS around each
-pixel's most probable disparity k* = argmax_k p_k, d = sum_window k p_k / sum_window p_k, through
-the full volume. Where p has two modes (a foreground and a background at an edge) the release's
-mean lies between them, wrong by several pixels; the window keeps the mode that wins (the
-single-modal weighted average of Chen et al., ICCV 2019, with a fixed radius).
+pixel's most probable disparity k* = argmax_k p_k (the first, on ties),
+d = sum_window k p_k / sum_window p_k. Where p has two modes (a foreground and a background at
+an edge) the release's mean lies between them, wrong by several pixels; the window keeps the
+mode that wins (the single-modal weighted average of Chen et al., ICCV 2019, with a fixed
+radius). It streams like "streaming" below, in O(H * W) memory.
 
 "streaming": the same result as "volume" with O(H * W) memory. Trilinear resizing is separable, so
 full-resolution plane k is (1 - a_k) S(c[j_k]) + a_k S(c[j_k + 1]), S the spatial
@@ -18,6 +19,15 @@ The streaming form resizes each low-resolution plane once, by gathering the two
 neighbouring samples and blending them (what the separable linear kernel reduces to
 when upsampling). `StreamingFold` takes the planes one at a time, so that evaluation
 can fold each cost map into the softmax as the recurrent sweep produces it.
+
+The window streams too: with v_k = -u_k arriving in order k = 0 .. D, the fold keeps the
+running argmax k* and max M = v_k* (the softmax's own), the window's sums
+S_w = sum exp(v_j - M) and T_w = sum j exp(v_j - M) over the planes j <= k seen so far with
+|j - k*| <= r, and the last r full-resolution planes v_{k-r} .. v_{k-1}. A plane k with
+v_k > M moves the window: S_w and T_w restart from those r planes and plane k, relative to
+v_k (planes before k - r are outside the new window, planes after k are still to come).
+Any other plane joins the sums if k <= k* + r. At the end d = T_w / S_w. That is r + 7
+(B, H, W) planes of state (r + 10 with confidence), whatever D.
 
 Confidence (evaluation only), from the shape of each pixel's distribution p_k, k = 0 .. D,
 each in (0, 1], higher = more confident, and independent of D:
@@ -91,16 +101,6 @@ def volume(costs, max_disp, height, width):
   return jnp.sum(prob * jnp.arange(max_disp + 1, dtype=costs.dtype)[None, :, None, None], 1)
 
 
-def window(costs, max_disp, height, width, radius=WINDOW_RADIUS):
-  """(B, n, h, w) costs -> (B, H, W) disparity: the soft-argmin over |k - argmax_k p_k| <= radius
-  (the module docstring's "window"), through the full (B, D + 1, H, W) volume."""
-  prob = jnp.exp(log_prob(costs, max_disp, height, width))
-  k = jnp.arange(max_disp + 1, dtype=costs.dtype)[None, :, None, None]
-  # The window holds the maximum, so its sum is positive.
-  prob = jnp.where(jnp.abs(k - jnp.argmax(prob, 1)[:, None]) <= radius, prob, 0)
-  return jnp.sum(prob * k, 1) / jnp.sum(prob, 1)
-
-
 def confidence(peak, entropy, variance):
   """The measures of `CONFIDENCE_MEASURES` (module docstring) from the distribution's maximum
   probability, entropy (nats) and variance (px^2), each (B, H, W).
@@ -130,9 +130,9 @@ def _interval_taps(n, num_out):
   """Output planes grouped by the low-resolution interval [j, j + 1] they blend.
 
   Returns (ks, ws, valid), each (n - 1, m): the output indices between planes j and
-  j + 1, their weight on plane j + 1, and which of the m slots are used. Outputs that
-  sit on the last plane (weight 0 on a clamped j + 1 = n - 1) are put in the last
-  interval with weight 1, the same value.
+  j + 1 in order, their weight on plane j + 1, and which of the m slots are used (the
+  first ones). Outputs that sit on the last plane (weight 0 on a clamped j + 1 = n - 1)
+  are put in the last interval with weight 1, the same value.
   """
   j0, _, a = _taps(n, num_out)
   last = j0 == n - 1
@@ -148,34 +148,45 @@ def _interval_taps(n, num_out):
 
 
 class StreamingFold:
-  """The online soft-argmin of "streaming", fed one low-resolution plane at a time.
+  """The online soft-argmin of "streaming", or of "window" with a radius, fed one
+  low-resolution plane at a time.
 
   `update(carry, plane, i)` takes plane i (i = 0 .. n - 1, in order), resizes it once,
   and folds the output planes between planes i - 1 and i into the running max, sum of
   exp and sum of k * exp (with `with_confidence`, also the running mean, the sum of
   exp * squared deviation and the sum of exp * log-probability terms the confidence
-  needs); `result(carry)` is the disparity, or (disparity, `confidence` measures).
-  `streaming` scans it over a stacked volume; the recurrent sweep feeds it each cost map
-  as it is produced, so the (B, n, h, w) stack never exists either. `cotangents` is the
-  gradient of one interval's outputs, for `streaming`'s backward pass.
+  needs; with `radius`, also the window's running argmax, sums and last planes, the
+  module docstring's streamed window); `result(carry)` is the disparity, or (disparity,
+  `confidence` measures of the whole distribution). `streaming` and `window` scan it over
+  a stacked volume; the recurrent sweep feeds it each cost map as it is produced, so the
+  (B, n, h, w) stack never exists either. `cotangents` is the gradient of one interval's
+  outputs, for `streaming`'s backward pass (the window has none).
   """
 
-  def __init__(self, num_planes, max_disp, height, width, with_confidence=False):
+  def __init__(self, num_planes, max_disp, height, width, with_confidence=False, radius=None):
+    """radius: None for the soft-argmin over the whole distribution ("streaming"), r >= 0
+    for the one over |k - k*| <= r ("window")."""
     if num_planes < 2:
       raise ValueError(f"StreamingFold needs at least 2 planes, got {num_planes}")
     self.height, self.width = height, width
     self.with_confidence = with_confidence
+    self.radius = radius
     self.ks, self.ws, self.valid = _interval_taps(num_planes, max_disp + 1)
 
   def init(self, batch, dtype=jnp.float32):
-    """The carry before plane 0: (max, sum, dot, moments, low plane), (B, H, W) arrays;
-    moments is () or, with confidence, (mean of k, sum of exp * (k - mean)^2,
-    sum of exp * (v - max))."""
+    """The carry before plane 0: (max, sum, dot, moments, window, low plane), (B, H, W)
+    arrays; moments is () or, with confidence, (mean of k, sum of exp * (k - mean)^2,
+    sum of exp * (v - max)); window is () or, with a radius, (argmax, window sum, window dot,
+    the last r values (r, B, H, W), oldest first)."""
     # A finite start: exp(run_max - new_max) of -inf - (-inf) would be NaN while every slot
-    # so far was unused.
+    # so far was unused. The window's last values start there too: the planes before k = 0
+    # weigh exp(-1e30 - v) = 0.
     full = lambda v: jnp.full((batch, self.height, self.width), v, dtype)
     moments = (full(0), full(0), full(0)) if self.with_confidence else ()
-    return full(-1e30), full(0), full(0), moments, full(0)
+    window = () if self.radius is None else (
+        full(0), full(0), full(0), jnp.full((self.radius, batch, self.height, self.width),
+                                            -1e30, dtype))
+    return full(-1e30), full(0), full(0), moments, window, full(0)
 
   def _interval(self, j, dtype):
     """Interval j's output indices, weights on its high plane and used slots, (m,) each."""
@@ -184,13 +195,18 @@ class StreamingFold:
 
   def update(self, carry, plane, i):
     """Folds (B, h, w) plane i; at i = 0 it is only stored as the next interval's low end."""
-    run_max, run_sum, run_dot, moments, low = carry
+    run_max, run_sum, run_dot, moments, window, low = carry
     high = _resize_plane(plane, self.height, self.width)
     k, w, ok = self._interval(jnp.maximum(i - 1, 0), plane.dtype)
     ok = ok & (i > 0)
-    for slot in range(self.ks.shape[1]):
+    values = [-((1 - w[slot]) * low + w[slot] * high) for slot in range(self.ks.shape[1])]
+    if window:
+      # The planes in order: the last r, then this interval's; the r before slot s are
+      # recent[s:s + r] (the used slots come first).
+      sums, recent = window[:3], list(window[3]) + values
+    for slot, value in enumerate(values):
       # Unused slots change nothing; the inner where keeps their exp finite.
-      value = jnp.where(ok[slot], -((1 - w[slot]) * low + w[slot] * high), run_max)
+      value = jnp.where(ok[slot], value, run_max)
       new_max = jnp.maximum(run_max, value)
       scale = jnp.exp(run_max - new_max)
       e = jnp.where(ok[slot], jnp.exp(value - new_max), 0)
@@ -204,8 +220,33 @@ class StreamingFold:
         # Each earlier term exp(v - M)(v - M) becomes scale * exp(v - M)(v - M + M - M').
         moments = (mean, run_m2 * scale + e * delta * (k[slot] - mean),
                    scale * (run_ent + (run_max - new_max) * run_sum) + e * (value - new_max))
+      if window:
+        sums = self._window_update(sums, value, k[slot], recent[slot:slot + self.radius],
+                                   value > run_max, e)
       run_max, run_sum, run_dot = new_max, run_sum * scale + e, run_dot * scale + k[slot] * e
-    return run_max, run_sum, run_dot, moments, high
+    if window:
+      # Sliced once per interval: a ring of planes shifted slot by slot, a grid of r x m
+      # selects, took XLA eight times as long to compile.
+      window = sums + (jax.lax.dynamic_slice_in_dim(jnp.stack(recent), jnp.sum(ok),
+                                                    self.radius),)
+    return run_max, run_sum, run_dot, moments, window, high
+
+  def _window_update(self, sums, value, k, before, is_max, e):
+    """Folds output plane k into the window's (argmax, sum, dot): value v_k; before, the r
+    values before it, oldest first; is_max, whether v_k is above the running max (the first
+    maximum is kept on ties, as argmax does); e = exp(v_k - M') with M' the new running
+    max, 0 for an unused slot."""
+    arg, w_sum, w_dot = sums
+    # A new maximum moves the window to the r planes before k and plane k, relative to v_k
+    # (the minimum only keeps the exps finite where v_k is no maximum and the where drops
+    # them).
+    before = [jnp.exp(jnp.minimum(v - value, 0)) for v in before]
+    moved_sum = 1 + sum(before)
+    moved_dot = k + sum((k - self.radius + j) * p for j, p in enumerate(before))
+    # Otherwise plane k joins a window that reaches it; M is unchanged then.
+    joined = jnp.where(k <= arg + self.radius, e, 0)
+    return (jnp.where(is_max, k, arg), jnp.where(is_max, moved_sum, w_sum + joined),
+            jnp.where(is_max, moved_dot, w_dot + k * joined))
 
   def cotangents(self, low, high, i, run_max, scale, disp):
     """The gradients on planes i - 1 (low) and i (high, both resized) of the disparity
@@ -223,14 +264,21 @@ class StreamingFold:
 
   def result(self, carry):
     """(B, H, W) disparity; with confidence, (disparity, {measure: (B, H, W)})."""
-    _, run_sum, run_dot, moments, _ = carry
-    disp = run_dot / run_sum
+    _, run_sum, run_dot, moments, window, _ = carry
+    disp = run_dot / run_sum if self.radius is None else window[2] / window[1]
     if not self.with_confidence:
       return disp
     _, run_m2, run_ent = moments
     # The running max is the largest v_k, so the peak probability is exp(0) / S.
     return disp, confidence(1 / run_sum, jnp.log(run_sum) - run_ent / run_sum,
                             run_m2 / run_sum)
+
+
+def make_fold(mode, num_planes, max_disp, height, width, with_confidence=False):
+  """The `StreamingFold` of "streaming" (the whole distribution) or "window" (radius
+  `WINDOW_RADIUS`, read at the call) for num_planes low-resolution planes."""
+  radius = WINDOW_RADIUS if mode == "window" else None
+  return StreamingFold(num_planes, max_disp, height, width, with_confidence, radius)
 
 
 def streaming(costs, max_disp, height, width):
@@ -301,6 +349,14 @@ def _streaming_bwd(max_disp, height, width, residuals, g):
 _streaming.defvjp(_streaming_fwd, _streaming_bwd)
 
 
+def window(costs, max_disp, height, width):
+  """(B, n, h, w) costs (n >= 2) -> (B, H, W) disparity: the soft-argmin over
+  |k - argmax_k p_k| <= WINDOW_RADIUS (the module docstring's "window"), a scan of its
+  `StreamingFold` in O(H * W) memory. For evaluation (its argmax has no gradient)."""
+  fold = make_fold("window", costs.shape[1], max_disp, height, width)
+  return fold.result(_fold_scan(fold, costs))
+
+
 def regress(costs, max_disp, height, width, mode):
   """Dispatches to `volume`, `streaming` or `window`; see the module docstring."""
   return {"volume": volume, "streaming": streaming, "window": window}[mode](
@@ -320,10 +376,7 @@ def regress_with_confidence(costs, max_disp, height, width, mode):
   Returns:
     ((B, H, W) disparity, {measure: (B, H, W)}).
   """
-  if mode == "window":
-    return (window(costs, max_disp, height, width),
-            volume_with_confidence(costs, max_disp, height, width)[1])
-  if mode == "volume" or costs.shape[1] < 2:
+  if mode == "volume" or (mode == "streaming" and costs.shape[1] < 2):
     return volume_with_confidence(costs, max_disp, height, width)
-  fold = StreamingFold(costs.shape[1], max_disp, height, width, with_confidence=True)
+  fold = make_fold(mode, costs.shape[1], max_disp, height, width, with_confidence=True)
   return fold.result(_fold_scan(fold, costs))

@@ -90,7 +90,7 @@ class SRHNet(nn.Module):
     (training keeps their inputs only; one more forward of the features).
   regression: "volume" (the release), "streaming" (same result, O(H * W) memory) or, for
     evaluation only, "window" (the soft-argmin around each pixel's most probable disparity;
-    `regression.window`, O(D * H * W) memory).
+    `regression.window`, streamed like "streaming": O(H * W) memory).
   dtype: compute dtype of the features and the aggregation, "float32" or "bfloat16" (a name
     or the jnp type); regression runs in float32.
   conv_backend: "auto", "xla" or "onednn": where the 2-D convolutions and their gradients
@@ -140,7 +140,7 @@ class SRHNet(nn.Module):
       train: training mode (batch statistics, every head's output).
       confidence: evaluation only: also return the last head's per-pixel confidence
         measures (`regression.CONFIDENCE_MEASURES`, from its disparity distribution; with
-        "streaming" computed inside the sweep, so memory stays flat in D).
+        "streaming" or "window" computed inside the sweep, so memory stays flat in D).
       log_prob: training only: also return each head's (B, D + 1, H, W) log-distribution
         over disparities (`regression.log_prob`), for a loss on the distribution. It is the
         full-resolution volume, O(D * H * W) memory whatever `regression` is.
@@ -175,9 +175,9 @@ class SRHNet(nn.Module):
     num_steps = self.max_disp // 4 + 1
     if self.aggregation == "cnn3d":
       costs = self.aggregator(f_left, f_right, num_steps, train)
-    elif self.regression == "streaming" and not train:
+    elif self.regression in ("streaming", "window") and not train:
       # Each cost map goes into the soft-argmin as the sweep makes it: memory flat in D.
-      fold = regression.StreamingFold(num_steps, self.max_disp, h, w, confidence)
+      fold = regression.make_fold(self.regression, num_steps, self.max_disp, h, w, confidence)
       return aggregation.recurrent_sweep(self, f_left, f_right, num_steps, remat="none",
                                          train=False, fold=fold)
     else:

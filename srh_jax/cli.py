@@ -158,11 +158,12 @@ def _parse_args(argv):
                       "pass); --depth and --ply leave out the pixels that fail it")
   parser.add_argument("--lr_threshold", type=float, default=1.0,
                       help="largest disagreement, px, that passes --lr_check (default 1)")
-  parser.add_argument("--regression", default="streaming", choices=regression.MODES,
-                      help="'streaming' (default) keeps memory flat in max_disp; 'volume' is "
-                      "the release's form, same result; 'window' averages only +-"
+  parser.add_argument("--regression", default="window", choices=regression.MODES,
+                      help="'window' (default) averages only +-"
                       f"{regression.WINDOW_RADIUS} px around each pixel's most probable "
-                      "disparity (sharper at edges; memory flat in max_disp too)")
+                      "disparity (sharper at edges); 'streaming' averages over the whole "
+                      "range (the release's protocol) and 'volume' is the release's form of "
+                      "it, O(max_disp) memory; the other two are flat in max_disp")
   parser.add_argument("--scale", type=_scales, default=(1.0,),
                       help="resize the pair by this factor before the network and the disparity "
                       "back (default 1: the release's protocol; 1.5: finer matching at 2.25x the "

@@ -120,6 +120,21 @@ def test_single_pair_outputs(tmp_path, capsys):
     _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--out", tmp_path / "in", "--png"])
 
 
+def test_default_regression_is_the_window(tmp_path):
+  # srh-predict's default soft-argmin is the window, not the release's whole-range mean.
+  left, right = _pair(3)
+  _write_rgb(tmp_path / "in/left.png", left)
+  _write_rgb(tmp_path / "in/right.png", right)
+  maps = {}
+  for regression in (None, "window", "streaming"):
+    out = tmp_path / str(regression)
+    extra = [] if regression is None else ["--regression", regression]
+    _run([tmp_path / "in/left.png", tmp_path / "in/right.png", "--out", out, "--npy"] + extra)
+    maps[regression] = np.load(out / "left.npy")
+  np.testing.assert_array_equal(maps[None], maps["window"])
+  assert np.abs(maps[None] - maps["streaming"]).max() > 0.01
+
+
 def _calib(path, focal, cx, cy, doffs, baseline):
   path.write_text(f"cam0=[{focal} 0 {cx}; 0 {focal} {cy}; 0 0 1]\n"
                   f"cam1=[{focal} 0 {cx + doffs}; 0 {focal} {cy}; 0 0 1]\n"

@@ -134,12 +134,12 @@ def wavefront_case():
   return params, fl, fr, weights, value, stacks, grads
 
 
-@pytest.mark.parametrize("remat", aggregation.REMAT_MODES)
-def test_wavefront_sweep_is_the_release_step_in_a_loop(remat, wavefront_case):
+def test_wavefront_sweep_is_the_release_step_in_a_loop(wavefront_case):
   # The sweep runs hourglass 2 of disparity i beside hourglass 1 of i + 1: both heads'
   # stacks, in disparity order, and the gradients must be those of the plain recurrence.
+  # Under the recipe's remat "step"; the other modes equal it (the remat test below).
   params, fl, fr, weights, want_value, want_stacks, want_grads = wavefront_case
-  sweep = _Sweep(remat=remat)
+  sweep = _Sweep(remat="step")
 
   def loss(p, fl, fr):
     stacks = sweep.apply({"params": p}, fl, fr, WAVEFRONT_STEPS, True)

@@ -33,6 +33,9 @@ def get_config():
   # Model selection on both held-out splits: val_ood (config.eval_split) and val_detail, whose
   # structure and StereoSGBM scores are those of real scenes; val is the in-style check.
   config.extra_eval_splits = ("val", "val_detail")
-  config.checkpoint_every_steps = 100
+  # A checkpoint every 50 steps; the evaluated ones (every 250) are kept for model selection
+  # (51 MB each on disk, the workdir's only).
+  config.checkpoint_every_steps = 50
   config.keep_checkpoints = 3
+  config.keep_checkpoint_every_steps = 250
   return config

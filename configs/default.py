@@ -132,6 +132,9 @@ def get_config():
   config.eval_aggregate = "pooled"  # top-level metrics: "pooled" over pixels or "mean_over_images"
   config.checkpoint_every_steps = 2000
   config.keep_checkpoints = 3
+  # Also keep for good each checkpoint whose step is a multiple of this (0: none); a multiple
+  # of checkpoint_every_steps.
+  config.keep_checkpoint_every_steps = 0
   config.progress_bar = True
   # On CPU, compile the train step with XLA's memory-optimised scheduler: it keeps the
   # backward pass's recomputation and transposes from being hoisted into the forward

@@ -54,6 +54,14 @@ def test_keeps_only_the_last_n(tmp_path):
   assert sorted(int(n) for n in os.listdir(tmp_path) if n.isdigit()) == [2, 3]
 
 
+def test_keeps_the_last_n_and_every_multiple_of_keep_every(tmp_path):
+  ckpt = formats.Checkpointer(tmp_path, keep=2, keep_every=4)
+  for step in range(1, 11):
+    ckpt.save(step, _state(float(step)), _config(), {"position": step})
+  ckpt.close()
+  assert sorted(int(n) for n in os.listdir(tmp_path) if n.isdigit()) == [4, 8, 9, 10]
+
+
 def test_keep_below_one_names_the_config_field(tmp_path):
   with pytest.raises(ValueError, match="keep_checkpoints"):
     formats.Checkpointer(tmp_path, keep=0)

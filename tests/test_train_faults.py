@@ -146,6 +146,9 @@ def test_sigterm_exits_143_after_saving_and_sigkill_during_a_save_resumes(tmp_pa
     ("num_workers", -1, r"config.num_workers must be 0 .* got -1"),
     ("data.synthetic_length", 0, r"config.data.synthetic_length must be positive, got 0"),
     ("data.synthetic_val_length", -2, r"config.data.synthetic_val_length must be positive"),
+    ("keep_checkpoint_every_steps", -1,
+     r"config.keep_checkpoint_every_steps must be 0 or a multiple of "
+     r"config.checkpoint_every_steps \(1\), got -1"),
 ])
 def test_bad_config_fields_are_named_before_anything_runs(tmp_path, key, value, match):
   with pytest.raises(ValueError, match=match):

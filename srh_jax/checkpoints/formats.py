@@ -117,12 +117,15 @@ class Checkpointer:
   Args:
     directory: the checkpoint folder (created if missing), e.g. workdir/checkpoints.
     keep: how many of the most recent checkpoints to keep.
+    keep_every: 0, or also keep for good each checkpoint whose step is a multiple of it
+      (config.keep_checkpoint_every_steps; e.g. the evaluated steps, for model selection).
   """
 
-  def __init__(self, directory, keep=3):
+  def __init__(self, directory, keep=3, keep_every=0):
     check_keep(keep)
     self.directory = os.path.abspath(directory)
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, keep_period=keep_every or None,
+                                           create=True)
     self._manager = ocp.CheckpointManager(self.directory, options=options)
 
   def latest_step(self):

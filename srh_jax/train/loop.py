@@ -77,6 +77,11 @@ def check_config(config):
   if not (math.isfinite(config.learning_rate) and config.learning_rate > 0):
     raise ValueError(f"config.learning_rate must be a positive number, got {config.learning_rate}")
   formats.check_keep(config.keep_checkpoints)
+  keep_every = config.keep_checkpoint_every_steps
+  if keep_every < 0 or keep_every % config.checkpoint_every_steps:
+    raise ValueError(f"config.keep_checkpoint_every_steps must be 0 or a multiple of "
+                     f"config.checkpoint_every_steps ({config.checkpoint_every_steps}), "
+                     f"got {keep_every}")
   splits = datasets.SYNTHETIC_SPLITS if config.data.name == "synthetic" else datasets.SPLITS
   for field, split in [("train_split", config.train_split), ("eval_split", config.eval_split)] + [
       ("extra_eval_splits", split) for split in config.extra_eval_splits]:
@@ -243,7 +248,8 @@ def train_and_evaluate(config, workdir):
   # compile several times faster (the key only seeds the initialisation).
   rng = jax.random.key(config.seed, impl="rbg")
   ckpt = formats.Checkpointer(os.path.join(workdir, "checkpoints"),
-                                  keep=config.keep_checkpoints)
+                              keep=config.keep_checkpoints,
+                              keep_every=config.keep_checkpoint_every_steps)
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   if ckpt.latest_step() is not None:
     replicated = sharding.replicated(mesh)

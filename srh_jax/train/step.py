@@ -154,7 +154,8 @@ def train_step(state, batch, *, model, tx, schedule, max_disp, loss_weights,
 # Config fields that only steer the loop around the programs. Every other field, a new knob
 # included, is part of the programs' cache key: changing it builds them again.
 _LOOP_FIELDS = ("num_train_steps", "num_epochs", "log_every_steps", "eval_every_steps",
-                "checkpoint_every_steps", "keep_checkpoints", "progress_bar")
+                "checkpoint_every_steps", "keep_checkpoints", "keep_checkpoint_every_steps",
+                "progress_bar")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,10 +24,11 @@ from benchmarks import common
 from srh_jax.ops import conv
 
 # (h, w, Cin, Cout, stride) of the SRH step's 3x3 convolutions at 256x512.
-STEP_SHAPES = [(64, 128, 32, 64, 1), (64, 128, 32, 32, 1), (64, 128, 64, 32, 1), (64, 128, 32, 48, 2),
-          (32, 64, 48, 96, 1), (32, 64, 48, 48, 1), (32, 64, 96, 48, 1), (32, 64, 48, 64, 2),
-          (16, 32, 64, 128, 1), (16, 32, 64, 64, 1), (16, 32, 128, 64, 1), (64, 128, 32, 8, 1),
-          (64, 128, 8, 1, 1)]
+STEP_SHAPES = [(64, 128, 32, 64, 1), (64, 128, 32, 32, 1), (64, 128, 64, 32, 1),
+               (64, 128, 32, 48, 2), (32, 64, 48, 96, 1), (32, 64, 48, 48, 1),
+               (32, 64, 96, 48, 1), (32, 64, 48, 64, 2), (16, 32, 64, 128, 1),
+               (16, 32, 64, 64, 1), (16, 32, 128, 64, 1), (64, 128, 32, 8, 1),
+               (64, 128, 8, 1, 1)]
 STEPS = 20
 
 
@@ -117,8 +118,9 @@ def main():
             f"{t['xla', 'gradients'] / t['onednn', 'gradients']:.2f}x |", flush=True)
   for dtype in args.dtypes:
     tot = lambda b, k: 1e3 * totals[(dtype, b, k)]
-    print(f"| {dtype} | | all | | | | | | | {tot('xla', 'forward'):.2f} | {tot('onednn', 'forward'):.2f}"
-          f" | {tot('xla', 'gradients'):.2f} | {tot('onednn', 'gradients'):.2f} | "
+    print(f"| {dtype} | | all | | | | | | | {tot('xla', 'forward'):.2f} | "
+          f"{tot('onednn', 'forward'):.2f} | {tot('xla', 'gradients'):.2f} | "
+          f"{tot('onednn', 'gradients'):.2f} | "
           f"{tot('xla', 'forward') / tot('onednn', 'forward'):.2f}x | "
           f"{tot('xla', 'gradients') / tot('onednn', 'gradients'):.2f}x |")
 

@@ -114,6 +114,7 @@ def test_predict_window_keeps_the_whole_distribution_s_confidence():
   np.testing.assert_allclose(disparity, inference.predict(
       variables, left, right, max_disp=MAX_DISP, **window), atol=1e-4)
 
+
 def _exact_matcher(variables, left, right, *, max_disp, **options):
   """A stand-in for the network: per pixel, the d in 0 .. max_disp whose right pixel x - d has
   exactly the left pixel's colour (random textures make it unique)."""

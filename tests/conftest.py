@@ -34,6 +34,11 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs",
 _TINY_TRAINING_FILES = ("test_portable.py", "test_train.py", "test_train_faults.py")
 
 
+def pytest_configure(config):
+  # Registered here too: pytest-xdist registers it, but the suite also runs without it.
+  config.addinivalue_line("markers", "xdist_group(name): tests one pytest-xdist worker runs")
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(items):
   for item in items:

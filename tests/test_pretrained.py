@@ -6,8 +6,8 @@ import zipfile
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import ml_collections
+import numpy as np
 import pytest
 
 from srh_jax.checkpoints import formats

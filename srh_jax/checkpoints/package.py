@@ -39,14 +39,14 @@ def average_variables(paths):
   if not paths:
     raise ValueError("average_variables: no checkpoints given")
   first, model_config = formats.load_variables(paths[0])
-  shapes = lambda tree: jax.tree.map(np.shape, tree)
+  shapes = jax.tree.map(np.shape, first)
   total = jax.tree.map(lambda a: np.asarray(a, np.float64), first)
   for path in paths[1:]:
     variables, other_config = formats.load_variables(path)
     if other_config != model_config:
       raise ValueError(f"{path}: model fields {other_config}, but {paths[0]} has {model_config}; "
                        "only checkpoints of one model can be averaged")
-    if shapes(variables) != shapes(first):
+    if jax.tree.map(np.shape, variables) != shapes:
       raise ValueError(f"{path}: its variables' names or shapes differ from {paths[0]}'s; only "
                        "checkpoints of one model can be averaged")
     total = jax.tree.map(lambda t, a: t + np.asarray(a, np.float64), total, variables)

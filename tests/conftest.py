@@ -4,6 +4,11 @@ Many tests compile the same programs (the network at the tiny test sizes, random
 weights, in this process and in the train.py / srh-predict subprocesses they start): with the
 cache, each compiles once per session. A fresh folder per session, removed at its end, unless
 JAX_COMPILATION_CACHE_DIR is already set.
+
+pytest-xdist runs each group of tests on one worker (`--dist loadgroup`, pyproject.toml): a group
+is a test file, except the files that train tests/tiny_training.py's program, which are one
+group, so that they run one after another and compile it once; on two workers at once, each
+would compile it.
 """
 
 import os
@@ -18,10 +23,27 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
 
 # pylint: disable=wrong-import-position
 import jax
+import pytest
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")))
+
+
+# The files whose training loops and train.py runs build tests/tiny_training.py's train step.
+TINY_TRAINING_FILES = ("test_portable.py", "test_train.py", "test_train_faults.py")
+
+
+def pytest_configure(config):
+  # Registered by pytest-xdist too; here for runs without it (-p no:xdist).
+  config.addinivalue_line("markers", "xdist_group(name): the pytest-xdist worker group")
+
+
+def pytest_collection_modifyitems(items):
+  for item in items:
+    name = item.path.name
+    group = "tiny_training" if name in TINY_TRAINING_FILES else name
+    item.add_marker(pytest.mark.xdist_group(group))
 
 
 def pytest_unconfigure(config):

@@ -173,30 +173,37 @@ def test_wavefront_evaluation_folds_head_2_in_disparity_order(wavefront_case):
   np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-4)
 
 
+def _sweep_value_and_grads(remat):
+  """A freshly traced, jitted (value, gradients) of a weighted sum of the 7-step sweep's
+  outputs, in the parameters and both feature maps; the weights are an argument. The two
+  tests below build the same "step" program from it, so the session's persistent
+  compilation cache (tests/conftest.py) compiles it once; a fresh trace, because the second
+  test swaps a function that the trace reads."""
+  def loss(params, f_left, f_right, weights):
+    outs = _Sweep(remat=remat).apply({"params": params}, f_left, f_right, 7, True)
+    return sum(jnp.sum(o * w) for o, w in zip(outs, weights))
+  return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
+
+
+def _assert_same_value_and_grads(got, want):
+  np.testing.assert_allclose(float(got[0]), float(want[0]), rtol=1e-5)
+  for a, b in zip(jax.tree.leaves(got[1]), jax.tree.leaves(want[1])):
+    # Float32 rounding differs between the orderings; scale the bound to the gradient.
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
+                               atol=1e-5 * float(jnp.max(jnp.abs(b))))
+
+
 def test_remat_modes_give_same_outputs_and_gradients(sweep_inputs):
   fl, fr, params = sweep_inputs
   weights = jnp.asarray(np.random.default_rng(1).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
-
-  def loss(p, fl, remat):
-    outs = _Sweep(remat=remat).apply({"params": p}, fl, fr, 7, True)
-    return sum(jnp.sum(o * w) for o, w in zip(outs, weights))
-
   results = {}
   for remat in aggregation.REMAT_MODES:
     init = lambda key, r=remat: _Sweep(remat=r).init(key, fl, fr, 7, True)
     assert jax.tree.structure(jax.eval_shape(init, _init_key(0))["params"]) == \
         jax.tree.structure(params)
-    value, grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=2)(
-        params, fl, remat)
-    results[remat] = (value, grads)
-  ref_value, ref_grads = results["none"]
+    results[remat] = _sweep_value_and_grads(remat)(params, fl, fr, weights)
   for remat in ("step", "nested"):
-    value, grads = results[remat]
-    np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads)):
-      # Float32 rounding differs between the orderings; scale the bound to the gradient.
-      np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
-                                 atol=1e-5 * float(jnp.max(jnp.abs(b))))
+    _assert_same_value_and_grads(results[remat], results["none"])
 
 
 def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, monkeypatch):
@@ -205,12 +212,6 @@ def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, mon
   # both feature maps).
   fl, fr, params = sweep_inputs
   weights = jnp.asarray(np.random.default_rng(3).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
-
-  def loss(p, fl, fr):
-    outs = _Sweep(remat="step").apply({"params": p}, fl, fr, 7, True)
-    return sum(jnp.sum(o * w) for o, w in zip(outs, weights))
-
-  grad = lambda: jax.value_and_grad(loss, argnums=(0, 1, 2))(params, fl, fr)
   original = aggregation.cost_inputs
   calls = []
 
@@ -219,14 +220,11 @@ def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, mon
     return original(step, None if plain else p, fl, fr)
 
   monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=False))
-  by_parts = grad()
+  by_parts = _sweep_value_and_grads("step")(params, fl, fr, weights)
   monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=True))
-  plain = grad()
+  plain = _sweep_value_and_grads("step")(params, fl, fr, weights)
   assert calls == [True, False]  # the sweep took the by-parts path, then the plain one
-  np.testing.assert_allclose(float(by_parts[0]), float(plain[0]), rtol=1e-5)
-  for a, b in zip(jax.tree.leaves(by_parts[1]), jax.tree.leaves(plain[1])):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
-                               atol=1e-5 * float(jnp.max(jnp.abs(b))))
+  _assert_same_value_and_grads(by_parts, plain)
 
 
 def test_nested_remat_handles_a_prime_number_of_steps(sweep_inputs):

@@ -46,7 +46,7 @@ def sweep_inputs():
   rng = np.random.default_rng(0)
   fl = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
   fr = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
-  # A threefry key, not _init_key: the remat modes' losses below agree to 1e-5 on these
+  # A threefry key, not _init_key: the by-parts test's losses agree to 1e-5 on these
   # parameters, while on those of RngBitGenerator key 0 the weighted sum cancels further and
   # they agree to 5e-5 only (measured).
   params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(0), fl, fr, 7,
@@ -134,30 +134,79 @@ def wavefront_case():
   return params, fl, fr, weights, value, stacks, grads
 
 
+def _sweep_value_and_grads(remat, num_steps=WAVEFRONT_STEPS):
+  """A freshly traced, jitted ((value, stacks), gradients) of the weighted sum of both heads'
+  stacks of a `num_steps` sweep, in the parameters and both feature maps; the weights are an
+  argument. The wavefront and remat tests below build the same "step" program from it, so
+  that the session's persistent compilation cache (tests/conftest.py) compiles it once; a
+  fresh trace, because the by-parts test swaps a function that the trace reads."""
+  def loss(params, f_left, f_right, weights):
+    stacks = _Sweep(remat=remat).apply({"params": params}, f_left, f_right, num_steps, True)
+    return sum(jnp.sum(s * w) for s, w in zip(stacks, weights)), stacks
+  return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
+
+
+def _assert_same_value_and_grads(got, want):
+  """Both ((value, stacks), gradients) alike, to float32 rounding."""
+  (value, stacks), grads = got
+  (want_value, want_stacks), want_grads = want
+  assert len(stacks) == 2
+  # Float32 rounding differs between the orderings; scale the bounds to the arrays.
+  for a, b in zip(stacks, want_stacks):
+    assert a.shape == b.shape
+    b = np.asarray(b)
+    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5 * np.abs(b).max())
+  np.testing.assert_allclose(float(value), float(want_value), rtol=1e-5)
+  assert jax.tree.structure(grads) == jax.tree.structure(want_grads)
+  for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
+    b = np.asarray(b)
+    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-5 * np.abs(b).max())
+
+
 def test_wavefront_sweep_is_the_release_step_in_a_loop(wavefront_case):
   # The sweep runs hourglass 2 of disparity i beside hourglass 1 of i + 1: both heads'
   # stacks, in disparity order, and the gradients must be those of the plain recurrence.
   # Under the recipe's remat "step"; the other modes equal it (the remat test below).
   params, fl, fr, weights, want_value, want_stacks, want_grads = wavefront_case
-  sweep = _Sweep(remat="step")
+  got = _sweep_value_and_grads("step")(params, fl, fr, weights)
+  assert got[0][1][0].shape == (1, WAVEFRONT_STEPS, 32, 32)
+  _assert_same_value_and_grads(got, ((want_value, want_stacks), want_grads))
 
-  def loss(p, fl, fr):
-    stacks = sweep.apply({"params": p}, fl, fr, WAVEFRONT_STEPS, True)
-    return sum(jnp.sum(s * w) for s, w in zip(stacks, weights)), stacks
 
-  (value, stacks), grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2),
-                                                      has_aux=True))(params, fl, fr)
-  assert len(stacks) == 2
-  for got, want in zip(stacks, want_stacks):
-    assert got.shape == (1, WAVEFRONT_STEPS, 32, 32)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
-  np.testing.assert_allclose(float(value), float(want_value), rtol=1e-5)
-  assert jax.tree.structure(grads) == jax.tree.structure(want_grads)
-  # Float32 rounding differs between the orderings; scale the bound to the gradient.
-  for got, want in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
-    want = np.asarray(want)
-    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4,
-                               atol=1e-5 * np.abs(want).max())
+def test_remat_modes_give_same_outputs_and_gradients(wavefront_case):
+  # 5 steps: "nested" runs them as 3 chunks of 2, the last one padded.
+  params, fl, fr, weights, _, _, _ = wavefront_case
+  results = {}
+  for remat in aggregation.REMAT_MODES:
+    init = lambda key, r=remat: _Sweep(remat=r).init(key, fl, fr, WAVEFRONT_STEPS, True)
+    assert jax.tree.structure(jax.eval_shape(init, _init_key(0))["params"]) == \
+        jax.tree.structure(params)
+    results[remat] = _sweep_value_and_grads(remat)(params, fl, fr, weights)
+  for remat in ("step", "nested"):
+    _assert_same_value_and_grads(results[remat], results["none"])
+
+
+def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, monkeypatch):
+  # The sweep convolves the cost maps by parts after initialisation; plain cost maps
+  # (what initialisation runs) must give the same outputs and gradients (parameters and
+  # both feature maps). On sweep_inputs, not the wavefront case: there a relative change of
+  # 1e-6 in the left features moves the gradients by 0.5 % (measured), as the two orderings'
+  # rounding does.
+  fl, fr, params = sweep_inputs
+  weights = jnp.asarray(np.random.default_rng(3).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
+  original = aggregation.cost_inputs
+  calls = []
+
+  def spy(step, p, fl, fr, plain):
+    calls.append(p is not None and not plain)
+    return original(step, None if plain else p, fl, fr)
+
+  monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=False))
+  by_parts = _sweep_value_and_grads("step", 7)(params, fl, fr, weights)
+  monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=True))
+  plain = _sweep_value_and_grads("step", 7)(params, fl, fr, weights)
+  assert calls == [True, False]  # the sweep took the by-parts path, then the plain one
+  _assert_same_value_and_grads(by_parts, plain)
 
 
 def test_wavefront_evaluation_folds_head_2_in_disparity_order(wavefront_case):
@@ -171,70 +220,6 @@ def test_wavefront_evaluation_folds_head_2_in_disparity_order(wavefront_case):
   want = regression.volume(want_stacks[1], max_disp, size, size)
   assert got.shape == (1, size, size)
   np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-4)
-
-
-def _sweep_value_and_grads(remat):
-  """A freshly traced, jitted (value, gradients) of a weighted sum of the 7-step sweep's
-  outputs, in the parameters and both feature maps; the weights are an argument. The two
-  tests below build the same "step" program from it, so the session's persistent
-  compilation cache (tests/conftest.py) compiles it once; a fresh trace, because the second
-  test swaps a function that the trace reads."""
-  def loss(params, f_left, f_right, weights):
-    outs = _Sweep(remat=remat).apply({"params": params}, f_left, f_right, 7, True)
-    return sum(jnp.sum(o * w) for o, w in zip(outs, weights))
-  return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
-
-
-def _assert_same_value_and_grads(got, want):
-  np.testing.assert_allclose(float(got[0]), float(want[0]), rtol=1e-5)
-  for a, b in zip(jax.tree.leaves(got[1]), jax.tree.leaves(want[1])):
-    # Float32 rounding differs between the orderings; scale the bound to the gradient.
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
-                               atol=1e-5 * float(jnp.max(jnp.abs(b))))
-
-
-def test_remat_modes_give_same_outputs_and_gradients(sweep_inputs):
-  fl, fr, params = sweep_inputs
-  weights = jnp.asarray(np.random.default_rng(1).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
-  results = {}
-  for remat in aggregation.REMAT_MODES:
-    init = lambda key, r=remat: _Sweep(remat=r).init(key, fl, fr, 7, True)
-    assert jax.tree.structure(jax.eval_shape(init, _init_key(0))["params"]) == \
-        jax.tree.structure(params)
-    results[remat] = _sweep_value_and_grads(remat)(params, fl, fr, weights)
-  for remat in ("step", "nested"):
-    _assert_same_value_and_grads(results[remat], results["none"])
-
-
-def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, monkeypatch):
-  # The sweep convolves the cost maps by parts after initialisation; plain cost maps
-  # (what initialisation runs) must give the same outputs and gradients (parameters and
-  # both feature maps).
-  fl, fr, params = sweep_inputs
-  weights = jnp.asarray(np.random.default_rng(3).normal(size=(2, 1, 7, 8, 12)), jnp.float32)
-  original = aggregation.cost_inputs
-  calls = []
-
-  def spy(step, p, fl, fr, plain):
-    calls.append(p is not None and not plain)
-    return original(step, None if plain else p, fl, fr)
-
-  monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=False))
-  by_parts = _sweep_value_and_grads("step")(params, fl, fr, weights)
-  monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=True))
-  plain = _sweep_value_and_grads("step")(params, fl, fr, weights)
-  assert calls == [True, False]  # the sweep took the by-parts path, then the plain one
-  _assert_same_value_and_grads(by_parts, plain)
-
-
-def test_nested_remat_handles_a_prime_number_of_steps(sweep_inputs):
-  fl, fr, params = sweep_inputs
-  # 5 steps run as 3 chunks of 2: the padded step must leave states and outputs alone.
-  run = lambda remat: jax.jit(_Sweep(remat=remat).apply, static_argnums=(3, 4))(
-      {"params": params}, fl, fr, 5, True)
-  for x, y in zip(run("nested"), run("none")):
-    assert x.shape == (1, 5, 8, 12)
-    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-4)
 
 
 @pytest.fixture(scope="module")

@@ -205,10 +205,13 @@ def test_srhnet_disparity_is_the_same_on_both_backends():
   right = jnp.roll(left, -3, axis=2)
   models = {b: srhnet.SRHNet(max_disp=16, regression="streaming", conv_backend=b)
             for b in ("xla", "onednn")}
-  variables = jax.jit(models["xla"].init)(jax.random.key(0), left, right)
-  texts = {b: jax.jit(m.apply).lower(variables, left, right).as_text() for b, m in models.items()}
+  # An RngBitGenerator key: XLA:CPU compiles the initialisers several times faster from it
+  # than from a threefry one.
+  variables = jax.jit(models["xla"].init)(jax.random.key(0, impl="rbg"), left, right)
+  lowered = {b: jax.jit(m.apply).lower(variables, left, right) for b, m in models.items()}
+  texts = {b: program.as_text() for b, program in lowered.items()}
   assert "srh_onednn_conv_fwd" in texts["onednn"] and "srh_onednn" not in texts["xla"]
-  got, want = (jax.jit(models[b].apply)(variables, left, right) for b in ("onednn", "xla"))
+  got, want = (lowered[b].compile()(variables, left, right) for b in ("onednn", "xla"))
   np.testing.assert_allclose(got, want, atol=1e-3)
 
 

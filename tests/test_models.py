@@ -46,9 +46,9 @@ def sweep_inputs():
   rng = np.random.default_rng(0)
   fl = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
   fr = jnp.asarray(rng.normal(size=(1, 8, 12, 32)), jnp.float32)
-  # A threefry key, not _init_key: the by-parts test's losses agree to 1e-5 on these
-  # parameters, while on those of RngBitGenerator key 0 the weighted sum cancels further and
-  # they agree to 5e-5 only (measured).
+  # A threefry key, not _init_key: on these parameters the sweep's weighted sums agree to 1e-5
+  # between orderings, while on those of RngBitGenerator key 0 they cancel further and agree
+  # to 5e-5 only (measured with the remat modes).
   params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(0), fl, fr, 7,
                                                          True)["params"]
   return fl, fr, params
@@ -146,19 +146,18 @@ def _sweep_value_and_grads(remat, num_steps=WAVEFRONT_STEPS):
   return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
 
 
-def _assert_same_value_and_grads(got, want):
+def _assert_same_value_and_grads(got, want, stacks_atol=1e-5):
   """Both ((value, stacks), gradients) alike, to float32 rounding."""
   (value, stacks), grads = got
   (want_value, want_stacks), want_grads = want
   assert len(stacks) == 2
-  # Float32 rounding differs between the orderings; scale the bounds to the arrays.
   for a, b in zip(stacks, want_stacks):
     assert a.shape == b.shape
-    b = np.asarray(b)
-    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5 * np.abs(b).max())
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=stacks_atol)
   np.testing.assert_allclose(float(value), float(want_value), rtol=1e-5)
   assert jax.tree.structure(grads) == jax.tree.structure(want_grads)
   for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
+    # Float32 rounding differs between the orderings; scale the bound to the gradient.
     b = np.asarray(b)
     np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-5 * np.abs(b).max())
 
@@ -169,7 +168,7 @@ def test_wavefront_sweep_is_the_release_step_in_a_loop(wavefront_case):
   # Under the recipe's remat "step"; the other modes equal it (the remat test below).
   params, fl, fr, weights, want_value, want_stacks, want_grads = wavefront_case
   got = _sweep_value_and_grads("step")(params, fl, fr, weights)
-  assert got[0][1][0].shape == (1, WAVEFRONT_STEPS, 32, 32)
+  assert all(s.shape == (1, WAVEFRONT_STEPS, 32, 32) for s in got[0][1])
   _assert_same_value_and_grads(got, ((want_value, want_stacks), want_grads))
 
 
@@ -206,7 +205,8 @@ def test_cost_convolution_by_parts_keeps_outputs_and_gradients(sweep_inputs, mon
   monkeypatch.setattr(aggregation, "cost_inputs", lambda *a: spy(*a, plain=True))
   plain = _sweep_value_and_grads("step", 7)(params, fl, fr, weights)
   assert calls == [True, False]  # the sweep took the by-parts path, then the plain one
-  _assert_same_value_and_grads(by_parts, plain)
+  # The stacks (up to 11 here) differ by up to 1.6e-5 between the orderings (measured).
+  _assert_same_value_and_grads(by_parts, plain, stacks_atol=5e-5)
 
 
 def test_wavefront_evaluation_folds_head_2_in_disparity_order(wavefront_case):

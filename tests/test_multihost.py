@@ -3,13 +3,15 @@
 The input: process p of P, loading B / P rows, gets exactly the rows p, p + P, ... of what one
 process loading B rows gets. The config fields of `jax.distributed.initialize`, checked before
 anything runs. Then end to end, tests/tiny_training.py's config at global batch 2 (XLA's
-convolutions, no rematerialisation): two processes with one CPU device and one row of every
-batch each (gloo between them), killed once the checkpoint of step 1 is complete and restarted
-in both processes, resume at their newest complete checkpoint and train as one process with
-batch 2 does, to float32 reduction order. (A resume that restarted the data, rather than
-continuing it, gives losses 10 % or more apart; the exact restoration of the whole train state
-is tests/test_train.py's, through the same Checkpointer.) The processes share the session's
-persistent compilation cache, so that the restarted ones do not compile again.
+convolutions, no rematerialisation, and the stacked-ConvGRU aggregator: what is tested here, the
+processes' rows, mesh, checkpoints and BatchNorm averages, is the same for every aggregator, and its
+train.py run costs 62 % of SRH's CPU time): two processes with one CPU device and one row of every
+batch each (gloo between them), killed once the checkpoint of step 1 is complete and restarted in
+both processes, resume at their newest complete checkpoint and train as one process with batch 2
+does, to float32 reduction order. (A resume that restarted the data, rather than continuing it,
+gives losses 10 % or more apart; the exact restoration of the whole train state is
+tests/test_train.py's, through the same Checkpointer.) The processes share the session's persistent
+compilation cache, so that the restarted ones do not compile again.
 """
 
 import os
@@ -37,7 +39,8 @@ NUM_STEPS = 3
 # "auto" would take oneDNN in the one-device run only.
 CHANGES = {"data.synthetic_length": 4, "batch_size": 2, "learning_rate": 1e-4,
            "num_train_steps": NUM_STEPS, "keep_checkpoints": NUM_STEPS,
-           "model.conv_backend": "xla", "model.remat": "none", "model.remat_features": False}
+           "model.conv_backend": "xla", "model.remat": "none", "model.remat_features": False,
+           "model.aggregation": "stacked_gru", "loss_weights": "(1.0,)"}
 TIMEOUT = 900  # seconds for one run: compiling the step on two loaded cores takes minutes
 
 
@@ -176,7 +179,8 @@ def test_killed_two_process_run_resumes_in_both_at_the_last_checkpoint(runs):
   _, pair, logs, newest = runs
   for log in logs:
     assert f"at step {newest}" in tiny_training.tail(log)  # "Resumed from ... at step N", in both
-    assert "Training srh on 2 devices" in tiny_training.tail(log)  # one mesh over both processes
+    # One mesh over both processes.
+    assert "Training stacked_gru on 2 devices" in tiny_training.tail(log)
   assert [r["step"] for r in _records(pair)] == list(range(1, NUM_STEPS + 1))
 
 
@@ -187,19 +191,18 @@ def test_two_processes_train_as_one_with_the_same_global_batch(runs):
   # Step 1: the same parameters on the same 2 examples (one row from each process, if the
   # shards are right); only the order of the sums differs.
   np.testing.assert_allclose(two[0]["loss"], one[0]["loss"], rtol=1e-6)
-  # The gradients of this model move by about 1% with the order of float32 sums alone (one
-  # device, the batch's two rows swapped: 0.8% of the gradient's norm; two devices: 0.4%), and
-  # Adam's steps are about learning_rate * sign(gradient): the components whose gradient is
-  # within that noise of 0 step the other way, and the runs drift apart from step 2 on (at
-  # learning rate 1e-4, measured on this machine: losses 7e-4 apart at step 3 and 5e-4 at step 4
-  # of a longer run; at 2e-3, 7% at step 4).
+  # The gradients move with the order of float32 sums alone (for SRH's: by about 1 % of their
+  # norm), and Adam's steps are about learning_rate * sign(gradient): the components whose
+  # gradient is within that noise of 0 step the other way, and the runs drift apart from step 2
+  # on (at learning rate 1e-4, measured on this machine: losses 4e-6 apart at step 2 and 7e-5 at
+  # step 3; SRH's aggregator, 7e-4 at step 3).
   # The steps' losses, each of another batch, are 10% or more apart.
   for a, b in zip(one, two):
     np.testing.assert_allclose(b["loss"], a["loss"], rtol=3e-3, err_msg=f"step {a['step']}")
   assert len({round(r["loss"], 2) for r in one}) == NUM_STEPS  # not one batch repeated
-  # The parameters: the same updates after step 1 up to that drift (measured: 0.18 of the two
-  # updates' norm; 0.24 of three); updates from other batches would differ by about their own
-  # norm.
+  # The parameters: the same updates after step 1 up to that drift (measured: 0.04 of the two
+  # updates' norm; SRH's aggregator, 0.18); updates from other batches would differ by about
+  # their own norm.
   start = jax.tree.leaves(_params(os.path.join(single, "checkpoints", "1")))
   final_one, final_two = jax.tree.leaves(_params(single)), jax.tree.leaves(_params(pair))
   norm = lambda leaves: np.sqrt(sum(np.sum(np.square(x)) for x in leaves))

@@ -7,7 +7,7 @@ it, so that the session's persistent compilation cache (tests/conftest.py) compi
 all of them: the data, loop, checkpoint and evaluation fields leave the program alone, while
 the batch size, the learning rate (a constant in the program) or a model field make another.
 tests/test_multihost.py starts from it too, with a program of its own (batch 2, XLA's
-convolutions).
+convolutions, the stacked-ConvGRU aggregator).
 """
 
 import os

@@ -27,12 +27,17 @@ def _init_key(seed):
   return jax.random.key(seed, impl="rbg")
 
 
-def _jit_small(fn, **kwargs):
-  """`jax.jit` at XLA's optimisation level 0, for the sweep's programs on small feature maps,
-  whose cost is nearly all compiling: level 0 halves it. A 7-step sweep's gradient on 8x12
-  maps takes 22 s of CPU to compile and 1.6 s to run at level 0, 46 s and 0.5 s at the default;
-  a threefry initialisation 7 s against 23 s (measured beside a training run)."""
-  return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 0}, **kwargs)
+@pytest.fixture(scope="module", autouse=True)
+def _level_0_compiles():
+  """This file's programs compile at XLA's optimisation level 0: at its sizes compiling is most
+  of their cost, and level 0 halves it while they run a few times slower. Measured beside a
+  training run: the file's tests take 400 s of CPU against 593 s at the default level; a
+  7-step sweep's gradient on 8x12 maps compiles in 22 s against 46 s, runs in 1.6 s against
+  0.5 s. The other test files keep the default."""
+  was = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)
+  yield
+  jax.config.update("jax_disable_most_optimizations", was)
 
 
 class _Sweep(nn.Module):
@@ -57,7 +62,7 @@ def sweep_inputs():
   # A threefry key, not _init_key: on these parameters the sweep's weighted sums agree to 1e-5
   # between orderings, while on those of RngBitGenerator key 0 they cancel further and agree
   # to 5e-5 only (measured with the remat modes).
-  params = _jit_small(_Sweep().init, static_argnums=(3, 4))(jax.random.key(0), fl, fr, 7,
+  params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(0), fl, fr, 7,
                                                          True)["params"]
   return fl, fr, params
 
@@ -67,13 +72,13 @@ def test_scan_equals_unrolled_python_loop(step, sweep_inputs):
   fl, fr, _ = sweep_inputs
   num_steps = 7
   sweep = _Sweep(step=step)
-  params = _jit_small(sweep.init, static_argnums=(3, 4))(_init_key(1), fl, fr, num_steps, True)
+  params = jax.jit(sweep.init, static_argnums=(3, 4))(_init_key(1), fl, fr, num_steps, True)
   params = params["params"]
-  scanned = _jit_small(sweep.apply, static_argnums=(3, 4))({"params": params}, fl, fr,
-                                                           num_steps, True)
+  scanned = jax.jit(sweep.apply, static_argnums=(3, 4))({"params": params}, fl, fr, num_steps,
+                                                        True)
 
   step_module = aggregation.SRHStep() if step == "srh" else aggregation.StackedGRUStep()
-  apply_step = _jit_small(step_module.apply, static_argnums=3)  # one compilation for every step
+  apply_step = jax.jit(step_module.apply, static_argnums=3)  # one compilation for every step
   state = step_module.initial_state(fl)
   padded = cost.pad_right_features(fr, num_steps)
   outs = []
@@ -122,8 +127,8 @@ def wavefront_case():
   rng = np.random.default_rng(4)
   fl, fr = (jnp.asarray(rng.normal(size=(1, 32, 32, 32)), jnp.float32) for _ in range(2))
   n = WAVEFRONT_STEPS
-  params = _jit_small(_Sweep().init, static_argnums=(3, 4))(jax.random.key(1), fl, fr, n,
-                                                            True)["params"]
+  params = jax.jit(_Sweep().init, static_argnums=(3, 4))(jax.random.key(1), fl, fr, n,
+                                                         True)["params"]
   weights = jnp.asarray(rng.normal(size=(2, 1, n, 32, 32)), jnp.float32)
 
   def reference(p, fl, fr):
@@ -137,8 +142,8 @@ def wavefront_case():
     stacks = tuple(jnp.stack([o[k] for o in outs], axis=1) for k in range(2))
     return sum(jnp.sum(s * w) for s, w in zip(stacks, weights)), stacks
 
-  (value, stacks), grads = _jit_small(jax.value_and_grad(reference, argnums=(0, 1, 2),
-                                                         has_aux=True))(params, fl, fr)
+  (value, stacks), grads = jax.jit(jax.value_and_grad(reference, argnums=(0, 1, 2),
+                                                      has_aux=True))(params, fl, fr)
   return params, fl, fr, weights, value, stacks, grads
 
 
@@ -151,7 +156,7 @@ def _sweep_value_and_grads(remat, num_steps=WAVEFRONT_STEPS):
   def loss(params, f_left, f_right, weights):
     stacks = _Sweep(remat=remat).apply({"params": params}, f_left, f_right, num_steps, True)
     return sum(jnp.sum(s * w) for s, w in zip(stacks, weights)), stacks
-  return _jit_small(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
+  return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
 
 
 def _assert_same_value_and_grads(got, want, stacks_atol=1e-5):
@@ -223,8 +228,8 @@ def test_wavefront_evaluation_folds_head_2_in_disparity_order(wavefront_case):
   params, fl, fr, _, _, want_stacks, _ = wavefront_case
   max_disp, size = 4 * (WAVEFRONT_STEPS - 1), 4 * 32
   fold = regression.StreamingFold(WAVEFRONT_STEPS, max_disp, size, size)
-  got = _jit_small(lambda p, fl, fr: _Sweep().apply({"params": p}, fl, fr, WAVEFRONT_STEPS,
-                                                    False, fold))(params, fl, fr)
+  got = jax.jit(lambda p, fl, fr: _Sweep().apply({"params": p}, fl, fr, WAVEFRONT_STEPS,
+                                                 False, fold))(params, fl, fr)
   want = regression.volume(want_stacks[1], max_disp, size, size)
   assert got.shape == (1, size, size)
   np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-4)

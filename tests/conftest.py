@@ -46,6 +46,25 @@ def pytest_collection_modifyitems(items):
     item.add_marker(pytest.mark.xdist_group(group))
 
 
+@pytest.fixture(scope="module")
+def level_0_compiles():
+  """The programs of the module that uses it compile at XLA's optimisation level 0.
+
+  For the files whose programs are small or run once (tests/test_models.py, test_onednn.py,
+  test_release_parity.py): there compiling is most of their cost, and level 0 halves it while
+  they run a few times slower. Measured beside a training run on the 2-core machine (user CPU):
+  test_models.py 393 s against 593 s at the default level, test_onednn.py and
+  test_release_parity.py 171 s against 227 s; a 7-step sweep's gradient on 8x12 maps compiles
+  in 22 s against 46 s and runs in 1.6 s against 0.5 s. Not for train.py's steps at the test
+  size, which run more than they compile: one 3-step run of tests/test_multihost.py's config
+  took 110 s against 90 s at level 0.
+  """
+  was = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)
+  yield
+  jax.config.update("jax_disable_most_optimizations", was)
+
+
 def pytest_unconfigure(config):
   del config
   if _OWN_CACHE:

@@ -16,6 +16,8 @@ from srh_jax.models import srhnet
 
 SIZE = 256  # the smallest image the feature extractor accepts
 
+pytestmark = pytest.mark.usefixtures("level_0_compiles")
+
 
 def _count(tree):
   return sum(int(np.prod(a.shape)) for a in jax.tree.leaves(tree))
@@ -25,19 +27,6 @@ def _init_key(seed):
   """A key for initialisation: XLA:CPU compiles the model's initialisers several times faster
   from RngBitGenerator keys than from threefry ones (as srh_jax/train/loop.py does)."""
   return jax.random.key(seed, impl="rbg")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _level_0_compiles():
-  """This file's programs compile at XLA's optimisation level 0: at its sizes compiling is most
-  of their cost, and level 0 halves it while they run a few times slower. Measured beside a
-  training run: the file's tests take 400 s of CPU against 593 s at the default level; a
-  7-step sweep's gradient on 8x12 maps compiles in 22 s against 46 s, runs in 1.6 s against
-  0.5 s. The other test files keep the default."""
-  was = jax.config.read("jax_disable_most_optimizations")
-  jax.config.update("jax_disable_most_optimizations", True)
-  yield
-  jax.config.update("jax_disable_most_optimizations", was)
 
 
 class _Sweep(nn.Module):

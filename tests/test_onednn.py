@@ -21,6 +21,7 @@ _REASON = onednn.unavailable_reason()
 if _REASON and os.environ.get("SRH_REQUIRE_ONEDNN"):
   raise RuntimeError(f"SRH_REQUIRE_ONEDNN is set but oneDNN is unusable: {_REASON}")
 needs_onednn = pytest.mark.skipif(_REASON is not None, reason=f"oneDNN unusable: {_REASON}")
+pytestmark = pytest.mark.usefixtures("level_0_compiles")
 
 
 def _lax_conv(x, kernel, stride, padding, dilation):

@@ -35,6 +35,8 @@ TOLERANCE_PX = 0.01
 # config under test.
 RELEASE_LOSS_WEIGHTS = (0.4, 1.2)
 
+pytestmark = pytest.mark.usefixtures("level_0_compiles")
+
 
 @pytest.fixture(scope="module")
 def release():
